@@ -1,0 +1,189 @@
+"""The configuration schema: every key a run may set, with the built-in defaults.
+
+``base_config()`` is the single source of truth for which keys exist. Experiment files in
+``configs/`` start from it and change values; command-line overrides (``--config.a.b=v``) and sweep
+overrides can only set keys that exist here, so a typo ends in an error naming the key instead of
+being silently ignored.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import ml_collections
+
+
+def base_config() -> ml_collections.ConfigDict:
+    """The built-in default run: BiSeNet + DCRM on synthetic SFS scenes, small enough for a CPU."""
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+
+    c.model = ml_collections.ConfigDict()
+    c.model.name = "bisenet"  # bisenet | swiftnet | afpnet | segnet | erfpspnet | inception_fcn
+    c.model.backbone = "resnet18"  # resnet18 | resnet34 (for ResNet-based nets)
+    c.model.pretrained = ""  # path to torchvision resnet weights (.pth / .npz / .safetensors)
+    c.model.width = 128  # decoder / context width where the network has one
+    c.model.dcrm = ml_collections.ConfigDict()
+    c.model.dcrm.enabled = True
+    c.model.dcrm.filter = "dynamic"  # dynamic | static
+    c.model.dcrm.asn = True
+    c.model.dcrm.pool = 20  # max-pool window = stride S
+    c.model.dcrm.upsample = "bilinear"  # bilinear | nearest
+    c.model.dcrm.placement = "output"  # output (the paper: input resolution) | head (native stride)
+    c.model.dcrm.hidden = (32,)  # widths of the 3x3 ConvBNReLU layers of the filter generator
+
+    c.data = ml_collections.ConfigDict()
+    c.data.source = "synthetic"  # synthetic | folder | camvid
+    c.data.root = ""  # folder datasets and CamVid
+    c.data.classes = "sfs"  # sfs | camvid | path to a JSON/YAML class table
+    c.data.train_split = "train"
+    c.data.val_split = "val"
+    c.data.test_split = "test"
+    c.data.image_dir = "images"  # folder datasets: <root>/<image_dir>/<split>/...
+    c.data.mask_dir = "masks"
+    c.data.list_file = ""  # folder datasets: optional '<split>.txt' pattern, '{split}' substituted
+    c.data.mask_format = "index"  # index | color
+    c.data.id_map = ""  # JSON {source_id: target_id}; unmapped ids become ignore
+    c.data.synthetic_size = (96, 128)  # (h, w) of synthetic scenes
+    c.data.synthetic_count = 64  # scenes in the synthetic train split (val/test get a quarter)
+    c.data.eval_size = ()  # () = full resolution; (h, w) resizes evaluation images
+    c.data.train_resize = ()  # optional (h, w) every training image is resized to before augmenting
+    c.data.scale_range = (0.5, 2.0)
+    c.data.crop = (96, 128)
+    c.data.flip = 0.5
+    c.data.color_jitter = 0.0
+    c.data.batch_size = 8  # global batch
+    c.data.num_workers = 0
+    c.data.prefetch = 2
+
+    c.train = ml_collections.ConfigDict()
+    c.train.steps = 600
+    c.train.lr = 0.01
+    c.train.momentum = 0.9
+    c.train.weight_decay = 5e-4
+    c.train.power = 0.9
+    c.train.warmup = 50
+    c.train.head_lr_mult = 1.0  # learning-rate multiplier for non-backbone parameters
+    c.train.loss = "ohem"  # ohem | ce
+    c.train.ohem_thresh = 0.7
+    c.train.ohem_min_kept_div = 16
+    c.train.aux_weight = 1.0
+    c.train.dtype = "float32"  # float32 | bfloat16 (compute; parameters stay float32)
+    c.train.log_every = 20
+    c.train.eval_every = 200
+    c.train.checkpoint_every = 200
+    c.train.keep = 2  # last k checkpoints kept (the best by mIoU is kept as well)
+    c.train.num_seeds = 1  # >1: train that many seeds at once with jax.vmap
+    c.train.progress = True
+
+    c.parallel = ml_collections.ConfigDict()
+    c.parallel.mode = "jit"  # jit | shard_map | pmap
+    c.parallel.grad_accum = 1  # micro-batches per step
+
+    c.eval = ml_collections.ConfigDict()
+    c.eval.num_images = 0  # 0 = the whole split
+    c.eval.num_vis = 4  # validation images in the prediction grid
+    return c
+
+
+def load_config_file(path: str | Path) -> ml_collections.ConfigDict:
+    """Import a Python config file and call its ``get_config()``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config file not found: {path}")
+    spec = importlib.util.spec_from_file_location(f"sfs_config_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    assert spec.loader is not None
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+        raise ValueError(f"config file {path} has no get_config()")
+    return module.get_config()
+
+
+def check_keys(config: ml_collections.ConfigDict, schema: ml_collections.ConfigDict | None = None,
+               prefix: str = "") -> None:
+    """Refuse any key that the schema (``base_config()``) does not have, naming the key."""
+    schema = base_config() if schema is None else schema
+    for key, value in config.items():
+        full = f"{prefix}{key}"
+        if key not in schema:
+            raise KeyError(f"unknown config key '{full}'")
+        if isinstance(value, ml_collections.ConfigDict):
+            if not isinstance(schema[key], ml_collections.ConfigDict):
+                raise KeyError(f"config key '{full}' is not a group")
+            check_keys(value, schema[key], prefix=f"{full}.")
+
+
+def parse_value(text: str) -> Any:
+    """Parse an override value the way a user types it: JSON/Python literals, else a string."""
+    low = text.strip()
+    if low in ("True", "true"):
+        return True
+    if low in ("False", "false"):
+        return False
+    try:
+        return json.loads(low)
+    except ValueError:
+        pass
+    try:
+        import ast
+
+        return ast.literal_eval(low)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def apply_overrides(config: ml_collections.ConfigDict,
+                    overrides: Mapping[str, Any] | Iterable[str]) -> ml_collections.ConfigDict:
+    """Return a copy of ``config`` with dotted-key overrides set (``{'train.lr': 0.1}`` or
+    ``['train.lr=0.1']``); an unknown key raises ``KeyError`` naming it."""
+    config = ml_collections.ConfigDict(config.to_dict())
+    if not isinstance(overrides, Mapping):
+        pairs = {}
+        for item in overrides:
+            if "=" not in item:
+                raise ValueError(f"override '{item}' is not of the form key=value")
+            key, value = item.split("=", 1)
+            pairs[key.strip()] = parse_value(value)
+        overrides = pairs
+    for key, value in overrides.items():
+        node = config
+        parts = key.split(".")
+        for part in parts[:-1]:
+            if part not in node or not isinstance(node[part], ml_collections.ConfigDict):
+                raise KeyError(f"unknown config key '{key}'")
+            node = node[part]
+        if parts[-1] not in node:
+            raise KeyError(f"unknown config key '{key}'")
+        old = node[parts[-1]]
+        if isinstance(old, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        with config.unlocked():
+            node[parts[-1]] = value
+    return config
+
+
+def to_json(config: ml_collections.ConfigDict) -> str:
+    return json.dumps(config.to_dict(), indent=2, sort_keys=True, default=list)
+
+
+def from_json(text: str) -> ml_collections.ConfigDict:
+    """Rebuild a config saved with ``to_json`` (lists back to tuples where the schema has tuples)."""
+    data = json.loads(text)
+    return apply_overrides(base_config(), _flatten(data))
+
+
+def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out

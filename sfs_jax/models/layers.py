@@ -1,0 +1,115 @@
+"""Building blocks shared by every network: conv + BatchNorm + ReLU, resizing, input normalisation.
+
+Kept in one place so that every model normalises images the same way, every BatchNorm honours the
+same ``axis_name`` (synchronised statistics across devices) and every upsampling is export-friendly
+(``antialias=False``, which jax2onnx requires).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Dtype = Any
+
+# ImageNet statistics, as torchvision's pretrained ResNets expect them (RGB, 0..255 scale).
+IMAGENET_MEAN = (0.485 * 255.0, 0.456 * 255.0, 0.406 * 255.0)
+IMAGENET_STD = (0.229 * 255.0, 0.224 * 255.0, 0.225 * 255.0)
+
+
+def normalize_images(images: jax.Array, dtype: Dtype = jnp.float32) -> jax.Array:
+    """RGB images (uint8 0..255, or float on the same 0..255 scale) → ImageNet-normalised floats.
+
+    Images travel as uint8 all the way from disk to here, so the host never ships 4× the bytes.
+    """
+    x = images.astype(jnp.float32)
+    mean = jnp.asarray(IMAGENET_MEAN, jnp.float32)
+    std = jnp.asarray(IMAGENET_STD, jnp.float32)
+    return ((x - mean) / std).astype(dtype)
+
+
+def resize(x: jax.Array, size: Sequence[int], method: str = "bilinear") -> jax.Array:
+    """Resize NHWC ``x`` to spatial ``size`` (h, w) without antialiasing (exportable to ONNX)."""
+    h, w = int(size[0]), int(size[1])
+    if x.shape[1] == h and x.shape[2] == w:
+        return x
+    return jax.image.resize(x, (x.shape[0], h, w, x.shape[3]), method=method, antialias=False)
+
+
+def upsample_nearest(x: jax.Array, factor: int) -> jax.Array:
+    """Exact nearest-neighbour ×factor upsampling by repetition (no interpolation arithmetic)."""
+    return jnp.repeat(jnp.repeat(x, factor, axis=1), factor, axis=2)
+
+
+def batch_norm(
+    train: bool,
+    axis_name: str | None = None,
+    dtype: Dtype = jnp.float32,
+    name: str | None = None,
+    scale_init: Any = nn.initializers.ones,
+) -> nn.BatchNorm:
+    """BatchNorm with PyTorch's defaults (momentum 0.1 ⇒ flax momentum 0.9, eps 1e-5).
+
+    ``axis_name`` synchronises batch statistics across devices under ``shard_map`` / ``pmap``.
+    """
+    return nn.BatchNorm(
+        use_running_average=not train,
+        momentum=0.9,
+        epsilon=1e-5,
+        axis_name=axis_name if train else None,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        scale_init=scale_init,
+        name=name,
+    )
+
+
+def conv(
+    features: int,
+    kernel: int | Sequence[int] = 3,
+    strides: int = 1,
+    dilation: int = 1,
+    use_bias: bool = False,
+    dtype: Dtype = jnp.float32,
+    name: str | None = None,
+    kernel_init: Any = nn.initializers.kaiming_normal(),
+    groups: int = 1,
+) -> nn.Conv:
+    """A 'same'-padded convolution with PyTorch's symmetric padding ((k-1)//2 · dilation)."""
+    ks = (kernel, kernel) if isinstance(kernel, int) else tuple(kernel)
+    pad = tuple(((k - 1) // 2 * dilation, (k - 1) // 2 * dilation) for k in ks)
+    return nn.Conv(
+        features,
+        ks,
+        strides=(strides, strides),
+        padding=pad,
+        kernel_dilation=(dilation, dilation),
+        use_bias=use_bias,
+        dtype=dtype,
+        param_dtype=jnp.float32,
+        kernel_init=kernel_init,
+        feature_group_count=groups,
+        name=name,
+    )
+
+
+class ConvBNReLU(nn.Module):
+    """Conv → BatchNorm → ReLU (the unit every real-time SS network is made of)."""
+
+    features: int
+    kernel: int = 3
+    strides: int = 1
+    dilation: int = 1
+    relu: bool = True
+    axis_name: str | None = None
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        x = conv(self.features, self.kernel, self.strides, self.dilation, dtype=self.dtype)(x)
+        x = batch_norm(train, self.axis_name, self.dtype)(x)
+        return nn.relu(x) if self.relu else x
