@@ -50,6 +50,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.id_map = ""  # JSON {source_id: target_id}; unmapped ids become ignore
     c.data.synthetic_size = (96, 128)  # (h, w) of synthetic scenes
     c.data.synthetic_count = 64  # scenes in the synthetic train split (val/test get a quarter)
+    c.data.synthetic_seed = 0  # fixes the synthetic dataset independently of the training seed
     c.data.eval_size = ()  # () = full resolution; (h, w) resizes evaluation images
     c.data.train_resize = ()  # optional (h, w) every training image is resized to before augmenting
     c.data.scale_range = (0.5, 2.0)
@@ -59,6 +60,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.batch_size = 8  # global batch
     c.data.num_workers = 0
     c.data.prefetch = 2
+    c.data.read_threads = 1  # grain reader threads
 
     c.train = ml_collections.ConfigDict()
     c.train.steps = 600
@@ -87,6 +89,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.eval = ml_collections.ConfigDict()
     c.eval.num_images = 0  # 0 = the whole split
     c.eval.num_vis = 4  # validation images in the prediction grid
+    c.eval.split = "val"  # split evaluated at the end of training (eval.json)
     return c
 
 
@@ -174,7 +177,7 @@ def to_json(config: ml_collections.ConfigDict) -> str:
 
 
 def from_json(text: str) -> ml_collections.ConfigDict:
-    """Rebuild a config saved with ``to_json`` (lists back to tuples where the schema has tuples)."""
+    """Rebuild a config saved with ``to_json`` (lists become tuples where the schema has them)."""
     data = json.loads(text)
     return apply_overrides(base_config(), _flatten(data))
 

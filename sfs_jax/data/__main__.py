@@ -1,0 +1,120 @@
+"""``python -m sfs_jax.data {check, preview, bench}``.
+
+  check    scan a split, print counts, sizes, pixel shares and every problem (exit 1 on problems)
+  preview  draw a few synthetic scenes next to their colour-coded labels
+  bench    loader throughput (images/s) with the training augmentation per worker count
+
+Config: ``--config configs/X.py`` (default: ``base_config()``) and ``--config.data.x=y`` overrides.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import ml_collections
+
+from sfs_jax.config import apply_overrides, base_config, load_config_file
+
+
+def _config(path: str | None, overrides: Sequence[str]) -> ml_collections.ConfigDict:
+    config = load_config_file(path) if path else base_config()
+    return apply_overrides(config, list(overrides))
+
+
+def _ints(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.replace("x", ",").split(",") if v.strip())
+
+
+def preview(out: str | Path, num: int = 6, size: Sequence[int] = (192, 256), seed: int = 0,
+            split: str = "train", cols: int = 2) -> Path:
+    """Save a grid of synthetic scenes, each beside its colour-coded label, with a legend."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.patches import Patch
+
+    from sfs_jax.classes import SFS_CLASSES
+    from sfs_jax.data.synthetic import render_scene
+
+    rows = int(np.ceil(num / cols))
+    h, w = int(size[0]), int(size[1])
+    fig, axes = plt.subplots(rows, 2 * cols, squeeze=False,
+                             figsize=(2 * cols * 3.2, rows * (3.2 * h / w + 0.4) + 1.0))
+    for ax in axes.ravel():
+        ax.axis("off")
+    for i in range(num):
+        scene = render_scene(seed, i, (h, w), split)
+        r, c = divmod(i, cols)
+        colors = SFS_CLASSES.colors[np.minimum(scene["label"], len(SFS_CLASSES) - 1)]
+        axes[r, 2 * c].imshow(scene["image"])
+        axes[r, 2 * c].set_title(f"{scene['name']} ({scene['layout']})", fontsize=8)
+        axes[r, 2 * c + 1].imshow(colors)
+        axes[r, 2 * c + 1].set_title("labels", fontsize=8)
+    handles = [Patch(facecolor=np.array(c.color) / 255, edgecolor="0.5", label=f"{c.id} {c.name}")
+               for c in SFS_CLASSES.classes]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.9 / (rows * (3.2 * h / w + 0.4) + 1.0), 1, 1))
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overrides = [a[len("--config."):] for a in argv if a.startswith("--config.")]
+    rest = [a for a in argv if not a.startswith("--config.")]
+    parser = argparse.ArgumentParser(prog="python -m sfs_jax.data", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in ("check", "bench", "preview"):
+        p = sub.add_parser(name)
+        p.add_argument("--config", default=None, help="Python config file (get_config())")
+        if name == "check":
+            p.add_argument("--split", default="train")
+            p.add_argument("--limit", type=int, default=0, help="scan only the first N items")
+        elif name == "bench":
+            p.add_argument("--workers", default="0,1,2", help="comma-separated worker counts")
+            p.add_argument("--steps", type=int, default=10)
+            p.add_argument("--warmup", type=int, default=2)
+            p.add_argument("--no-plain", action="store_true", help="skip the plain-loop row")
+        else:
+            p.add_argument("--out", default="docs/synthetic_scenes.png")
+            p.add_argument("--num", type=int, default=6)
+            p.add_argument("--size", default="192,256", help="h,w")
+            p.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(rest)
+    try:
+        config = _config(args.config, overrides)
+    except (KeyError, ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    if args.command == "check":
+        from sfs_jax.data.check import scan
+
+        report = scan(config.data, args.split, limit=args.limit)
+        print(report.format())
+        return 0 if report.ok else 1
+    if args.command == "preview":
+        path = preview(args.out, args.num, _ints(args.size), args.seed)
+        print(f"wrote {path}")
+        return 0
+    from sfs_jax.data.bench import run
+
+    rows = run(config.data, _ints(args.workers), args.steps, args.warmup,
+               plain=not args.no_plain)
+    for row in rows:
+        print(json.dumps(row))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
