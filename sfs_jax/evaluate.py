@@ -1,0 +1,88 @@
+"""Evaluation: full-resolution, single-scale confusion matrix accumulated on the device → IoU, mIoU.
+
+``python -m sfs_jax.evaluate --workdir DIR [--split val|test] [--checkpoint best|last|STEP]`` writes
+``eval.json`` (or ``eval_<split>.json`` with ``--out``) in the workdir.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+from sfs_jax import data as data_lib
+from sfs_jax import files, metrics
+
+
+def evaluate_split(engine: Any, state: Any, config: Any, split: str, class_names: list[str], *,
+                   num_images: int = 0, num_vis: int = 0, progress: bool = False
+                   ) -> tuple[dict, list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """Run ``engine.eval_step`` over a split; return the summary dict and up to ``num_vis`` examples
+    (image, label, prediction) for the picture grid."""
+    num_classes = len(class_names)
+    confusion = jnp.zeros((num_classes, num_classes), jnp.int32)
+    examples: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    count = 0
+    start = time.perf_counter()
+    batches = data_lib.eval_batches(config.data, split, process_index=jax.process_index(),
+                                    process_count=jax.process_count())
+    bar = tqdm(batches, desc=f"eval {split}", disable=not progress, leave=False, unit="img")
+    for batch in bar:
+        device_batch = engine.put_batch(batch)
+        cm, pred = engine.eval_step(state, device_batch)
+        confusion = confusion + cm
+        if len(examples) < num_vis:
+            pred = np.asarray(jax.device_get(pred))
+            for i in range(min(len(pred), num_vis - len(examples))):
+                examples.append((np.asarray(batch["image"][i]), np.asarray(batch["label"][i]),
+                                 pred[i]))
+        count += len(batch["image"])
+        if num_images and count >= num_images:
+            break
+    cm_host = np.asarray(jax.device_get(confusion)).astype(np.int64)
+    summary = metrics.summarize(cm_host, class_names)
+    summary["num_images"] = int(count)
+    summary["split"] = split
+    summary["seconds"] = round(time.perf_counter() - start, 3)
+    return summary, examples
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m sfs_jax.evaluate", description=__doc__)
+    p.add_argument("--workdir", required=True, help="a training workdir (holds config.json)")
+    p.add_argument("--split", default="val")
+    p.add_argument("--checkpoint", default="best", help="best | last | STEP")
+    p.add_argument("--num-images", type=int, default=0, help="0 = the whole split")
+    p.add_argument("--out", default="", help="output JSON (default: WORKDIR/eval.json)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, e.g. data.root=/path (repeatable)")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    from sfs_jax import train  # the trainer knows how to rebuild a run from its workdir
+
+    workdir = Path(args.workdir)
+    run = train.load_run(workdir, checkpoint=args.checkpoint, overrides=args.set)
+    summary, _ = evaluate_split(run.engine, run.state, run.config, args.split, run.class_names,
+                                num_images=args.num_images, progress=True)
+    summary["checkpoint"] = args.checkpoint
+    summary["step"] = int(jax.device_get(run.state.step))
+    out = Path(args.out) if args.out else workdir / "eval.json"
+    if jax.process_index() == 0:
+        files.write_json_atomic(out, summary)
+    print(f"mIoU {100 * summary['miou']:.2f}% on {summary['num_images']} {args.split} images "
+          f"(checkpoint {args.checkpoint}, step {summary['step']}) → {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
