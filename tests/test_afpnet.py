@@ -1,0 +1,141 @@
+"""AFPNet: shapes at odd sizes (with and without DCRM), the CPPM cascade, LMM, gradients."""
+
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import sfs_jax.models
+import sfs_jax.models.afpnet as afpnet
+from sfs_jax.models.layers import ConvBNReLU
+
+
+def _np_pool2(x: np.ndarray) -> np.ndarray:
+    """Ceil-mode 2×2 mean over the valid pixels, by loops."""
+    b, h, w, c = x.shape
+    out = np.zeros((b, -(-h // 2), -(-w // 2), c), np.float64)
+    for i in range(out.shape[1]):
+        for j in range(out.shape[2]):
+            out[:, i, j] = x[:, 2 * i:2 * i + 2, 2 * j:2 * j + 2].mean(axis=(1, 2))
+    return out
+
+
+def _np_cascade(x: np.ndarray, levels: int) -> list[np.ndarray]:
+    out, y = [], x.astype(np.float64)
+    for k in range(levels):
+        y = y.mean(axis=(1, 2), keepdims=True) if k == levels - 1 else _np_pool2(y)
+        out.append(y)
+    return out
+
+
+def _filled_variables(net: nn.Module, *args) -> dict:
+    """Variables of the net's shapes filled from NumPy (He-normal kernels, unit BN): much cheaper
+    than compiling ``init``, and all a gradient-flow check needs."""
+    rng = np.random.default_rng(0)
+
+    def fill(path, s):
+        name = path[-1].key
+        if name == "kernel":
+            std = math.sqrt(2.0 / math.prod(s.shape[:-1]))
+            return jnp.asarray(rng.normal(size=s.shape).astype(np.float32) * std)
+        return jnp.ones(s.shape) if name in ("scale", "var") else jnp.zeros(s.shape)
+
+    shapes = jax.eval_shape(net.init, jax.random.key(0), *args)
+    return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+@pytest.mark.parametrize("dcrm", [None, {"pool": 4}])
+def test_create_afpnet_shapes_at_odd_size(dcrm):
+    model = sfs_jax.models.create("afpnet", 11, dcrm=dcrm)
+    x = jnp.zeros((2, 67, 93, 3), jnp.uint8)
+    (logits, aux), variables = jax.eval_shape(
+        lambda k: model.init_with_output(k, x, True), jax.random.key(0))
+    assert logits.shape == (2, 67, 93, 11) and logits.dtype == jnp.float32
+    assert [a.shape for a in aux] == [(2, 67, 93, 11)] * 2
+    assert ("dcrm" in variables["params"]) == (dcrm is not None)
+
+
+def test_afpnet_native_strides_and_width():
+    net = sfs_jax.models.MODELS["afpnet"](num_classes=5, backbone="resnet18", width=64,
+                                          axis_name=None, dtype=jnp.float32)
+    x = jnp.zeros((1, 67, 93, 3))
+    variables = jax.eval_shape(net.init, jax.random.key(0), x)
+    logits, (aux16, aux32) = jax.eval_shape(lambda v: net.apply(v, x), variables)
+    # ResNet strides of 67×93: 1/8 → 9×12, 1/16 → 5×6, 1/32 → 3×3.
+    assert logits.shape == (1, 9, 12, 5)
+    assert aux16.shape == (1, 5, 6, 5) and aux32.shape == (1, 3, 3, 5)
+    p = variables["params"]
+    assert p["cppm"]["fuse"]["Conv_0"]["kernel"].shape == (3, 3, 512 + 4 * 32, 64)
+    assert p["lmm16"]["query"]["kernel"].shape == (1, 1, 64, 32)
+    assert "backbone" in p and "layer4_1" in p["backbone"]
+
+
+def test_cascade_pool_levels_each_pool_the_previous():
+    x = np.random.default_rng(0).normal(size=(2, 11, 7, 3)).astype(np.float32)
+    levels = afpnet.cascade_pool(jnp.asarray(x), levels=4)
+    ref = _np_cascade(x, 4)
+    assert [lv.shape[1:3] for lv in levels] == [(6, 4), (3, 2), (2, 1), (1, 1)]
+    for got, want in zip(levels, ref, strict=True):
+        np.testing.assert_allclose(np.asarray(got), want, atol=1e-5)
+    # Each level from the previous one: level k+1 == 2×2 mean of level k (not of the input).
+    for k in range(2):
+        np.testing.assert_allclose(np.asarray(levels[k + 1]), _np_pool2(np.asarray(levels[k])),
+                                   atol=1e-6)
+    only_pools = afpnet.cascade_pool(jnp.asarray(x), levels=2, global_last=False)
+    assert [lv.shape[1:3] for lv in only_pools] == [(6, 4), (3, 2)]
+
+
+def test_cppm_feeds_its_level_convs_the_cascade():
+    """Record the inputs of CPPM's level convolutions and compare them with the NumPy cascade."""
+    x = np.random.default_rng(1).normal(size=(2, 5, 9, 8)).astype(np.float32)
+    cppm = afpnet.CPPM(width=16, levels=4)
+    variables = _filled_variables(cppm, jnp.asarray(x))
+    seen: dict[str, np.ndarray] = {}
+
+    def record(next_fun, args, kwargs, context):
+        mod = context.module
+        if isinstance(mod, ConvBNReLU) and (mod.name or "").startswith("level"):
+            seen[mod.name] = np.asarray(args[0])
+        return next_fun(*args, **kwargs)
+
+    with nn.intercept_methods(record):
+        out = cppm.apply(variables, jnp.asarray(x))
+    assert out.shape == (2, 5, 9, 16)
+    ref = _np_cascade(x, 4)
+    assert sorted(seen) == [f"level{k}" for k in range(1, 5)]
+    for k, want in enumerate(ref, start=1):
+        np.testing.assert_allclose(seen[f"level{k}"], want, atol=1e-5)
+
+
+def test_lmm_output_follows_the_skip_resolution():
+    lmm = afpnet.LMM(width=8, key_dim=4)
+    low, skip = jnp.ones((1, 3, 4, 8)), jnp.ones((1, 5, 8, 6))
+    variables = _filled_variables(lmm, low, skip)
+    assert jax.eval_shape(lmm.apply, variables, low, skip).shape == (1, 5, 8, 8)
+    with pytest.raises(ValueError, match="integer stride"):
+        jax.eval_shape(lmm.apply, variables, low, jnp.ones((1, 4, 8, 6)))
+
+
+@pytest.mark.slow
+def test_every_afpnet_parameter_gets_a_gradient():
+    net = afpnet.AFPNet(num_classes=3, width=16, key_dim=8)
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 35, 45, 3)).astype(np.float32))
+    variables = _filled_variables(net, x)
+    rng = np.random.default_rng(3)
+
+    def loss(params):
+        (logits, aux), _ = net.apply({"params": params, "batch_stats": variables["batch_stats"]},
+                                     x, True, mutable=["batch_stats"])
+        outs = (logits, *aux)
+        return sum(jnp.sum(o * rng.normal(size=o.shape).astype(np.float32)) for o in outs)
+
+    grads = jax.jit(jax.grad(loss))(variables["params"])
+    flat = jax.tree_util.tree_flatten_with_path(grads)[0]
+    dead = [jax.tree_util.keystr(p) for p, g in flat if not np.any(np.asarray(g) != 0)]
+    assert not dead, f"parameters without gradient: {dead}"
+    assert all(np.all(np.isfinite(np.asarray(g))) for _, g in flat)
