@@ -1,0 +1,126 @@
+"""Evaluation metrics (confusion matrix, IoU, mIoU) and wall-clock timing helpers for FPS.
+
+Convention: ``cm[t, p]`` counts pixels of true class ``t`` predicted as ``p``. The confusion matrix
+is built on the device (jit-able, int32 per batch) and accumulated on the host in int64, where a
+long evaluation cannot overflow; IoUs are computed from the accumulated matrix.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+IGNORE = 255
+
+
+def confusion_matrix(pred: jax.Array, labels: jax.Array, num_classes: int,
+                     ignore: int = IGNORE) -> jax.Array:
+    """``[C, C]`` int32 counts of (truth, prediction) over pixels whose label is in ``[0, C)``.
+
+    Pixels labelled ``ignore`` (or any other value outside the class range) are not counted;
+    predictions are assumed to be in range (they come from an argmax over C logits).
+    """
+    if pred.shape != labels.shape:
+        raise ValueError(f"pred {pred.shape} and labels {labels.shape} must have the same shape")
+    c = int(num_classes)
+    labels = labels.astype(jnp.int32).ravel()
+    pred = pred.astype(jnp.int32).ravel()
+    valid = (labels != ignore) & (labels >= 0) & (labels < c)
+    index = jnp.where(valid, labels * c + pred, 0)
+    counts = jnp.bincount(index, weights=valid.astype(jnp.int32), length=c * c)
+    return counts.astype(jnp.int32).reshape(c, c)
+
+
+def iou_from_confusion(cm: np.ndarray | jax.Array) -> tuple[np.ndarray, float]:
+    """Per-class IoU (NaN where a class is absent from both truth and prediction) and the mIoU.
+
+    mIoU is the mean over the classes that are not NaN (NaN if every class is absent). Host-side,
+    in float64.
+    """
+    cm = np.asarray(cm, dtype=np.float64)
+    tp = np.diag(cm)
+    union = cm.sum(0) + cm.sum(1) - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = np.where(union > 0, tp / union, np.nan)
+    miou = float(np.nanmean(iou)) if np.isfinite(iou).any() else float("nan")
+    return iou, miou
+
+
+def iou_from_confusion_jnp(cm: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``iou_from_confusion`` on the device (float32), e.g. for in-graph validation summaries."""
+    cm = cm.astype(jnp.float32)
+    tp = jnp.diag(cm)
+    union = cm.sum(0) + cm.sum(1) - tp
+    iou = jnp.where(union > 0, tp / jnp.maximum(union, 1.0), jnp.nan)
+    return iou, jnp.nanmean(iou)
+
+
+def _json_float(x: float) -> float | None:
+    return None if not math.isfinite(x) else float(x)
+
+
+def summarize(cm: np.ndarray | jax.Array, class_names: Sequence[str]) -> dict[str, Any]:
+    """A JSON-ready summary: ``{"miou", "iou": {name: iou}, "pixel_accuracy"}``.
+
+    A class absent from both truth and prediction has no IoU: it is reported as ``None`` (JSON
+    ``null``), never NaN, so the output is valid strict JSON. ``miou`` is ``None`` only when every
+    class is absent (e.g. an empty evaluation).
+    """
+    cm = np.asarray(cm, dtype=np.int64)
+    if cm.shape != (len(class_names), len(class_names)):
+        raise ValueError(
+            f"confusion matrix of shape {cm.shape} does not match {len(class_names)} class names"
+        )
+    iou, miou = iou_from_confusion(cm)
+    total = cm.sum()
+    return {
+        "miou": _json_float(miou),
+        "iou": {name: _json_float(float(v)) for name, v in zip(class_names, iou, strict=True)},
+        "pixel_accuracy": _json_float(float(np.trace(cm) / total) if total else float("nan")),
+    }
+
+
+class Timer:
+    """Context manager measuring wall-clock seconds; call ``jax.block_until_ready`` inside it."""
+
+    def __enter__(self) -> Timer:
+        self.start = time.perf_counter()
+        self.seconds = float("nan")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.seconds = time.perf_counter() - self.start
+
+
+def time_fn(fn: Callable[..., Any], *args: Any, warmup: int = 2, runs: int = 10,
+            clock: Callable[[], float] = time.perf_counter) -> dict[str, float]:
+    """Seconds per call of ``fn(*args)``: ``{"median", "mean", "min", "max", "runs"}``.
+
+    Each call is waited for with ``jax.block_until_ready`` (JAX dispatch is asynchronous, so
+    without it one would time the dispatch). The ``warmup`` calls absorb compilation and are not
+    counted. ``clock=time.process_time`` measures CPU seconds instead of wall-clock ones: on a CPU
+    shared with other jobs and with single-threaded XLA, that is the stable measure of work.
+    """
+    if runs < 1:
+        raise ValueError(f"runs must be >= 1, got {runs}")
+    for _ in range(warmup):
+        jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(runs):
+        start = clock()
+        jax.block_until_ready(fn(*args))
+        times.append(clock() - start)
+    return {
+        "median": statistics.median(times),
+        "mean": statistics.fmean(times),
+        "min": min(times),
+        "max": max(times),
+        "runs": float(runs),
+    }
