@@ -113,3 +113,24 @@ class ConvBNReLU(nn.Module):
         x = conv(self.features, self.kernel, self.strides, self.dilation, dtype=self.dtype)(x)
         x = batch_norm(train, self.axis_name, self.dtype)(x)
         return nn.relu(x) if self.relu else x
+
+
+def _adaptive_bins(n: int, out: int) -> jax.Array:
+    """(out × n) averaging matrix of PyTorch's adaptive pooling: bin i spans
+    ``[floor(i·n/out), ceil((i+1)·n/out))``."""
+    rows = []
+    for i in range(out):
+        start, end = (i * n) // out, -(-((i + 1) * n) // out)
+        rows.append([1.0 / (end - start) if start <= k < end else 0.0 for k in range(n)])
+    return jnp.asarray(rows, jnp.float32)
+
+
+def adaptive_avg_pool(x: jax.Array, size: Sequence[int]) -> jax.Array:
+    """Average-pool NHWC ``x`` to a static ``size`` (h, w) grid, exactly like PyTorch's
+    ``adaptive_avg_pool2d`` (bins may overlap when the grid does not divide the input).
+
+    Computed as two small averaging-matrix contractions (static shapes, jit- and export-friendly).
+    """
+    ah = _adaptive_bins(x.shape[1], int(size[0])).astype(x.dtype)
+    aw = _adaptive_bins(x.shape[2], int(size[1])).astype(x.dtype)
+    return jnp.einsum("ih,bhwc,jw->bijc", ah, x, aw)

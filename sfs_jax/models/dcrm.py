@@ -1,0 +1,122 @@
+"""DCRM: the Dynamic Context-based Refinement Module (a per-pixel C×C filter over pooled scores).
+
+Given class scores ``z`` (B×H×W×C):
+
+1. a shallow generator (3×3 ConvBNReLU per width in ``hidden``, then a 1×1 conv with bias to
+   C·C channels) predicts a C×C matrix ``W[b,h,w,i,j]`` per pixel;
+2. PUDF: ``z`` is max-pooled with window = stride = ``pool`` (bottom/right edge padded with -inf,
+   so every H, W works and a partial window holds only real pixels), upsampled back to H×W → ``P``;
+3. ``T[b,h,w,i] = Σ_j W[b,h,w,i,j] · P[b,h,w,j]``;
+4. ASN ``σ(T) = T − mean_c T`` (adjustments sum to zero over classes; ``asn=False`` skips it);
+5. output ``z + σ(T)``.
+
+The generator's last layer starts at zero (kernel and bias), so the module is an exact identity at
+initialisation: the refined network starts at the vanilla network's performance. ``filter='static'``
+replaces the generator by one learned C×C matrix shared by all pixels (also zero-initialised).
+
+Memory, not arithmetic, bounds DCRM at full resolution. The filter tensor ``W`` (the 1×1 conv's
+output, C² values per pixel) is materialised once: 396 MB in float32 at 640×1280 with C = 11; the
+reshape and the per-pixel mat-vec fuse into one pass that reads it (see :class:`FilterHead` for
+the bias). Fusing the conv into that pass as well (a broadcast multiply-reduce) removes ``W`` but
+ran several times slower on CPU. ``placement='head'`` (DCRM at the net's stride) shrinks it 64× at
+stride 8. ``python -m sfs_jax.models --summary`` prints the compiled footprint of both placements.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from sfs_jax.models.layers import ConvBNReLU, Dtype, resize
+
+FILTERS = ("dynamic", "static")
+UPSAMPLES = ("bilinear", "nearest")
+
+
+def pudf_pool(z: jax.Array, pool: int, upsample: str = "bilinear") -> jax.Array:
+    """Max-pool NHWC ``z`` with window = stride = ``pool`` and resize back to its H×W.
+
+    The grid is ``ceil(H/pool) × ceil(W/pool)``; bottom/right windows that overhang the image are
+    padded with -inf, so they take the max of their real pixels only. Upsampling uses half-pixel
+    centres (PyTorch ``align_corners=False``) without antialiasing.
+    """
+    if upsample not in UPSAMPLES:
+        raise ValueError(f"DCRM upsample must be one of {UPSAMPLES}, got '{upsample}'")
+    h, w = z.shape[1], z.shape[2]
+    ph, pw = -(-h // pool), -(-w // pool)
+    # flax pads reduce_window with the max's identity (-inf), not zero.
+    pooled = nn.max_pool(z, window_shape=(pool, pool), strides=(pool, pool),
+                         padding=((0, ph * pool - h), (0, pw * pool - w)))
+    return resize(pooled, (h, w), upsample)
+
+
+def dynamic_filter(w: jax.Array, p: jax.Array) -> jax.Array:
+    """``T[..., i] = Σ_j W[..., i*C + j] · P[..., j]`` for a flat per-pixel filter ``w`` (…×C²)."""
+    c = p.shape[-1]
+    return jnp.einsum("...ij,...j->...i", w.reshape(*w.shape[:-1], c, c), p)
+
+
+def asn(t: jax.Array) -> jax.Array:
+    """Adjustment-score normalisation: subtract the per-pixel mean over classes."""
+    return t - jnp.mean(t, axis=-1, keepdims=True)
+
+
+class FilterHead(nn.Module):
+    """The generator's last layer (1×1 conv with bias to C·C, zero-initialised) applied to ``P``.
+
+    Parameters are exactly an ``nn.Conv``'s (``kernel`` 1×1×K×C², ``bias`` C²), but the bias is
+    applied as its own C×C matrix, ``T = W_conv·P + B·P``: adding it to the conv's output first
+    made XLA materialise the C² filter tensor twice (on CPU, the DCRM forward at 640×1280 with
+    C = 11 needed 793 MB of temporaries that way, 505 MB this way).
+    """
+
+    num_classes: int
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, h: jax.Array, p: jax.Array) -> jax.Array:
+        c = self.num_classes
+        kernel = self.param("kernel", nn.initializers.zeros, (1, 1, h.shape[-1], c * c),
+                            jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c * c,), jnp.float32)
+        w = jnp.einsum("...k,kn->...n", h, kernel[0, 0].astype(self.dtype))
+        return dynamic_filter(w, p) + jnp.einsum("ij,...j->...i",
+                                                 bias.reshape(c, c).astype(self.dtype), p)
+
+
+class DCRM(nn.Module):
+    """``DCRM(num_classes)(z, train) -> z + σ(T)``; an exact identity at initialisation."""
+
+    num_classes: int
+    filter: str = "dynamic"
+    asn: bool = True
+    pool: int = 20
+    upsample: str = "bilinear"
+    hidden: Sequence[int] = (32,)
+    axis_name: str | None = None
+    dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, z: jax.Array, train: bool = False) -> jax.Array:
+        c = self.num_classes
+        if z.shape[-1] != c:
+            raise ValueError(f"DCRM expects {c} classes in the last axis, got shape {z.shape}")
+        if self.filter not in FILTERS:
+            raise ValueError(f"DCRM filter must be one of {FILTERS}, got '{self.filter}'")
+        x = z.astype(self.dtype)
+        p = pudf_pool(x, int(self.pool), self.upsample)
+        if self.filter == "dynamic":
+            h = x
+            for i, width in enumerate(self.hidden):
+                h = ConvBNReLU(int(width), 3, axis_name=self.axis_name, dtype=self.dtype,
+                               name=f"gen_{i}")(h, train)
+            t = FilterHead(c, dtype=self.dtype, name="gen_out")(h, p)
+        else:
+            m = self.param("static_filter", nn.initializers.zeros, (c, c), jnp.float32)
+            t = jnp.einsum("ij,...j->...i", m.astype(self.dtype), p)
+        if self.asn:
+            t = asn(t)
+        return z + t.astype(z.dtype)
