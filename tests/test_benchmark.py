@@ -1,0 +1,86 @@
+"""The benchmark CLI on a tiny registered network: JSON last, required keys, consistent numbers."""
+
+from __future__ import annotations
+
+import json
+
+import flax.linen as nn
+import jax.numpy as jnp
+import pytest
+
+from sfs_jax import benchmark, models
+
+
+class _TinyNet(nn.Module):
+    """One strided conv: logits at stride 2, no auxiliary heads (compiles in a blink)."""
+
+    num_classes: int
+    backbone: str = "resnet18"
+    width: int = 8
+    axis_name: str | None = None
+    dtype: jnp.dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x, train):
+        x = nn.Conv(self.width, (3, 3), strides=2, dtype=self.dtype)(x)
+        return nn.Conv(self.num_classes, (1, 1), dtype=self.dtype)(nn.relu(x)), ()
+
+
+if "tiny_bench" not in models.MODELS:
+    models.register("tiny_bench")(_TinyNet)
+
+ARGS = ["--model", "tiny_bench", "--height", "64", "--width", "64", "--runs", "2", "--warmup",
+        "1", "--matmul-size", "64", "--config.model.dcrm.hidden=(4,)"]
+
+
+def last_json(capsys) -> dict:
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) > 1  # a human table first
+    return json.loads(lines[-1])
+
+
+def test_benchmark_prints_json_last_with_required_keys(capsys):
+    assert benchmark.main([*ARGS, "--compare-vanilla"]) == 0
+    out = last_json(capsys)
+    for key in ("model", "height", "width", "batch", "latency_ms", "fps"):
+        assert key in out
+    assert (out["model"], out["height"], out["width"], out["batch"]) == ("tiny_bench", 64, 64, 1)
+    assert out["output_shape"] == [1, 64, 64, 11]
+    assert out["latency_min_ms"] <= out["latency_ms"] <= out["latency_max_ms"]
+    assert out["fps"] == pytest.approx(1e3 / out["latency_ms"])
+    assert out["flops"] > 0 and out["matmul"]["gflop_per_s"] > 0
+    assert out["fraction_of_matmul"] == pytest.approx(out["gflop_per_s"]
+                                                      / out["matmul"]["gflop_per_s"])
+    van = out["vanilla"]
+    assert out["dcrm"]["enabled"] and not van["dcrm"]["enabled"]
+    # DCRM's generator: 3×3 conv 11→4 (no bias) + BN(4) + 1×1 conv 4→121 with bias.
+    assert out["dcrm_params"] == 3 * 3 * 11 * 4 + 2 * 4 + 4 * 121 + 121
+    assert out["flops"] > van["flops"]
+    assert out["dcrm_overhead"] == pytest.approx(out["latency_ms"] / van["latency_ms"] - 1)
+    assert out["fps_drop"] == pytest.approx(van["fps"] - out["fps"])
+
+
+def test_benchmark_batch_dtype_and_bad_key(capsys):
+    assert benchmark.main([*ARGS, "--batch", "2", "--dtype", "bfloat16",
+                           "--config.model.dcrm.enabled=False"]) == 0
+    out = last_json(capsys)
+    assert out["batch"] == 2 and out["dtype"] == "bfloat16" and "vanilla" not in out
+    assert out["fps"] == pytest.approx(2e3 / out["latency_ms"])
+    assert out["output_shape"] == [2, 64, 64, 11]
+    assert benchmark.main([*ARGS, "--config.model.nope=1"]) == 2
+    assert "model.nope" in capsys.readouterr().err
+
+
+def test_config_flags_are_split_from_the_rest():
+    rest, overrides = benchmark.split_config_flags(
+        ["--model", "x", "--config.train.lr=0.1", "--config.data.crop", "(8,8)", "--runs", "3"])
+    assert rest == ["--model", "x", "--runs", "3"]
+    assert overrides == ["train.lr=0.1", "data.crop=(8,8)"]
+
+
+def test_interleaved_rounds_rotate_order():
+    calls = []
+    cands = {n: (lambda n=n: calls.append(n) or jnp.zeros(()), ()) for n in "abc"}
+    times = benchmark.time_interleaved(cands, runs=2, warmup=1)
+    assert calls == list("abc" "bca" "cab")
+    assert {k: len(v) for k, v in times.items()} == {"a": 2, "b": 2, "c": 2}
