@@ -30,7 +30,9 @@ from sfs_jax import config as config_lib
 from sfs_jax import data as data_lib
 from sfs_jax import evaluate as evaluate_lib
 from sfs_jax import files, models, optim, parallel, viz
+from sfs_jax import seeds as seeds_lib
 from sfs_jax import step as step_lib
+from sfs_jax.models import weights as weights_lib
 
 
 class TrainingDiverged(RuntimeError):
@@ -60,24 +62,44 @@ def compute_dtype(train_config: Any) -> Any:
     return jnp.bfloat16 if name == "bfloat16" else jnp.float32
 
 
-def build_run(config: ml_collections.ConfigDict, *, seed: int | None = None) -> Run:
-    """Model, optimiser, compiled steps and a freshly initialised (possibly pretrained) state."""
+def _init_state(config: ml_collections.ConfigDict, model: Any, tx: Any, seed: int) -> Any:
+    crop = tuple(config.data.crop)
+    # 'rbg' keys: initialising with the default (partitionable threefry) keys compiles 2-3x slower
+    # on CPU; initialisation needs no cross-backend reproducibility.
+    init_key = jax.random.key(seed, impl="rbg")
+    state = step_lib.create_train_state(init_key, model, tx, (1, crop[0], crop[1], 3))
+    if config.model.pretrained:
+        loaded = weights_lib.apply_pretrained(
+            {"params": state.params, "batch_stats": state.batch_stats}, config.model)
+        state = state.replace(params=loaded["params"], batch_stats=loaded["batch_stats"])
+    return state
+
+
+def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None = None) -> Run:
+    """Model, optimiser, compiled steps and a freshly initialised (possibly pretrained) state.
+
+    With several ``seeds`` the state is stacked over them and the engine is a vmapped
+    ``seeds.SeedEngine``; otherwise a ``parallel.Engine`` for ``parallel.mode``.
+    """
     config_lib.check_keys(config)
     table = data_lib.class_table(config.data)
     num_classes = len(table)
     axis_name = parallel.batch_norm_axis(config.parallel)
     model = models.create_from_config(config.model, num_classes, axis_name=axis_name,
                                       dtype=compute_dtype(config.train))
-    seed = config.seed if seed is None else seed
-    crop = tuple(config.data.crop)
     tx = optim.make_optimizer(config.train)
-    state = step_lib.create_train_state(jax.random.key(seed), model, tx, (1, crop[0], crop[1], 3))
-    optim.make_optimizer(config.train, state.params)  # checks head_lr_mult against the tree
-    if config.model.pretrained:
-        state = state.replace(**models.apply_pretrained(
-            {"params": state.params, "batch_stats": state.batch_stats}, config.model))
-    engine = parallel.create_engine(config.parallel, model=model, tx=tx, train_config=config.train,
-                                    num_classes=num_classes)
+    seeds = [config.seed] if seeds is None else list(seeds)
+    states = [_init_state(config, model, tx, s) for s in seeds]
+    optim.make_optimizer(config.train, states[0].params)  # checks head_lr_mult against the tree
+    if len(seeds) == 1:
+        engine: Any = parallel.create_engine(config.parallel, model=model, tx=tx,
+                                             train_config=config.train, num_classes=num_classes)
+        state = states[0]
+    else:
+        engine = seeds_lib.create_seed_engine(len(seeds), model=model, tx=tx,
+                                              train_config=config.train, num_classes=num_classes,
+                                              grad_accum=int(config.parallel.grad_accum))
+        state = seeds_lib.stack_trees(states)
     return Run(config=config, model=model, tx=tx, engine=engine, state=engine.put_state(state),
                class_table=table)
 
@@ -99,104 +121,181 @@ def _check_resume_config(workdir: Path, config: ml_collections.ConfigDict) -> No
                          "use a new --workdir or the same config to resume")
 
 
+def seed_configs(config: ml_collections.ConfigDict) -> list[ml_collections.ConfigDict]:
+    """``train.num_seeds = S`` → S ordinary single-seed configs (seeds ``seed … seed + S − 1``)."""
+    n = int(config.train.num_seeds)
+    if n < 1:
+        raise ValueError(f"config key 'train.num_seeds' must be >= 1, got {n}")
+    return [config_lib.apply_overrides(config, {"seed": config.seed + k, "train.num_seeds": 1})
+            for k in range(n)]
+
+
 def run(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
-    """Train (or resume) the run of ``config`` in ``workdir``; return the final evaluation."""
-    config_lib.check_keys(config)
-    workdir = Path(workdir)
+    """Train (or resume) the run of ``config`` in ``workdir``; return the final evaluation.
+
+    With ``train.num_seeds = S > 1`` the S seeds train at once (vmapped) into ordinary run folders
+    ``workdir/seed=K``; the result then holds every seed's evaluation and their mean mIoU.
+    """
+    configs = seed_configs(config)
+    if len(configs) == 1:
+        return run_many(configs, [Path(workdir)])[0]
+    workdirs = [Path(workdir) / f"seed={c.seed}" for c in configs]
+    results = run_many(configs, workdirs)
+    mious = [r["miou"] for r in results]
+    summary = {"miou": float(np.mean(mious)), "miou_std": float(np.std(mious, ddof=1)),
+               "num_images": results[0]["num_images"], "seeds": [c.seed for c in configs],
+               "runs": [str(w) for w in workdirs]}
+    if jax.process_index() == 0:
+        files.write_json_atomic(Path(workdir) / "seeds.json", summary)
+    return summary
+
+
+def _restore_group(ckpts: list, engine: Any, state: Any, vmapped: bool
+                   ) -> tuple[Any, list[dict], list[dict], int]:
+    """Restore every seed at the newest step all of them hold (a kill between two seeds' saves
+    leaves them one checkpoint apart)."""
+    common = set(ckpts[0].all_steps())
+    for c in ckpts[1:]:
+        common &= set(c.all_steps())
+    if not common:
+        raise checkpoint_lib.CheckpointError(
+            "the seed folders share no checkpoint step: "
+            + ", ".join(f"{c.directory}: {c.all_steps()}" for c in ckpts))
+    step = max(common)
+    host = engine.get_state(state)
+    restored, loader_states, metas = [], [], []
+    for i, c in enumerate(ckpts):
+        target = seeds_lib.unstack_tree(host, i) if vmapped else host
+        st, loader_state, meta = c.restore(step, target)
+        restored.append(st)
+        loader_states.append(loader_state)
+        metas.append(meta or {})
+    state = seeds_lib.stack_trees(restored) if vmapped else restored[0]
+    return engine.put_state(state), loader_states, metas, step
+
+
+def run_many(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path]
+             ) -> list[dict]:
+    """Train runs that differ only in their seed together (one run: no vmap, any parallel mode)."""
+    for c in configs:
+        config_lib.check_keys(c)
+    base = configs[0]
+    if any(config_lib.apply_overrides(c, {"seed": base.seed}).to_dict() != base.to_dict()
+           for c in configs[1:]):
+        raise ValueError("runs trained together may differ only in 'seed'")
+    vmapped = len(configs) > 1
     is_main = jax.process_index() == 0
-    tc = config.train
-    ckpt = checkpoint_lib.Checkpointer(workdir / "checkpoints", keep=tc.keep)
+    tc = base.train
+    ckpts = [checkpoint_lib.Checkpointer(Path(w) / "checkpoints", keep=tc.keep) for w in workdirs]
     if is_main:
-        if ckpt.latest_step() is not None:
-            _check_resume_config(workdir, config)
-        files.write_text_atomic(workdir / "config.json", config_lib.to_json(config))
+        for c, w, ck in zip(configs, workdirs, ckpts, strict=True):
+            if ck.latest_step() is not None:
+                _check_resume_config(Path(w), c)
+            files.write_text_atomic(Path(w) / "config.json", config_lib.to_json(c))
 
-    r = build_run(config)
-    state = r.state
-    loader = data_lib.make_train_loader(config.data, config.seed, num_steps=tc.steps,
-                                        process_index=jax.process_index(),
-                                        process_count=jax.process_count())
+    r = build_run(base, seeds=[c.seed for c in configs] if vmapped else None)
+    engine, state = r.engine, r.state
+    loaders = [data_lib.make_train_loader(c.data, c.seed, num_steps=tc.steps,
+                                          process_index=jax.process_index(),
+                                          process_count=jax.process_count()) for c in configs]
     start_step = 0
-    best_miou = -1.0
-    if ckpt.latest_step() is not None:
-        state, loader_state, meta = ckpt.restore("last", state)
-        state = r.engine.put_state(state)
-        loader.set_state(loader_state)
-        start_step = int(jax.device_get(state.step))
-        best_miou = float((meta or {}).get("best_miou", -1.0))
+    best = [-1.0] * len(configs)
+    if all(ck.latest_step() is not None for ck in ckpts):
+        state, loader_states, metas, start_step = _restore_group(ckpts, engine, state, vmapped)
+        for loader, ls in zip(loaders, loader_states, strict=True):
+            loader.set_state(ls)
+        best = [float(m.get("best_miou", -1.0)) for m in metas]
         if is_main:
-            files.truncate_jsonl(workdir / "metrics.jsonl", start_step)
-            print(f"resuming {workdir} from step {start_step}")
+            for w in workdirs:
+                files.truncate_jsonl(Path(w) / "metrics.jsonl", start_step)
+            print(f"resuming {', '.join(map(str, workdirs))} from step {start_step}")
 
-    writer = _tensorboard(workdir) if is_main else None
-    step_rng = jax.random.fold_in(jax.random.key(config.seed), 1)
+    writers = [_tensorboard(Path(w)) for w in workdirs] if is_main else []
+    step_keys = [jax.random.fold_in(jax.random.key(c.seed), 1) for c in configs]
     finite = jnp.array(True)
-    last_val: float | None = None
+    last_val: list[float | None] = [None] * len(configs)
     bar = tqdm(total=tc.steps, initial=start_step, desc="train", unit="step",
                disable=not (tc.progress and is_main), dynamic_ncols=True)
-    iterator = iter(loader)
+    iterators = [iter(loader) for loader in loaders]
     tick, tick_step = time.perf_counter(), start_step
     try:
         for step in range(start_step, tc.steps):
-            batch = next(iterator)
-            state, m = r.engine.train_step(state, r.engine.put_batch(batch),
-                                           jax.random.fold_in(step_rng, step))
-            finite = finite & jnp.isfinite(m["loss"]) & jnp.isfinite(m["grad_norm"])
+            batches = [next(it) for it in iterators]
+            keys = [jax.random.fold_in(k, step) for k in step_keys]
+            if vmapped:
+                state, m = engine.train_step(state, engine.put_batches(batches), jnp.stack(keys))
+            else:
+                state, m = engine.train_step(state, engine.put_batch(batches[0]), keys[0])
+            finite = finite & jnp.all(jnp.isfinite(m["loss"]) & jnp.isfinite(m["grad_norm"]))
             done = step + 1
             last = done == tc.steps
             if done % tc.log_every == 0 or last:
-                row = {k: float(v) for k, v in jax.device_get(m).items()}
-                _guard(finite, done, workdir)
+                host_m = jax.device_get(m)
+                _guard(finite, done, workdirs)
                 now = time.perf_counter()
-                row.update(step=done, images_per_s=(done - tick_step) * config.data.batch_size
-                           / max(now - tick, 1e-9))
+                speed = ((done - tick_step) * base.data.batch_size * len(configs)
+                         / max(now - tick, 1e-9))
                 tick, tick_step = now, done
-                if is_main:
-                    files.append_jsonl(workdir / "metrics.jsonl", row)
-                    _scalars(writer, row, done)
-                bar.set_postfix(loss=f"{row['loss']:.3f}", lr=f"{row['lr']:.2e}",
-                                img_s=f"{row['images_per_s']:.1f}")
+                rows = [{k: float(np.asarray(v)[i] if vmapped else v) for k, v in host_m.items()}
+                        for i in range(len(configs))]
+                for i, row in enumerate(rows):
+                    row.update(step=done, images_per_s=speed)
+                    if is_main:
+                        files.append_jsonl(Path(workdirs[i]) / "metrics.jsonl", row)
+                        _scalars(writers[i], row, done)
+                bar.set_postfix(loss=f"{rows[0]['loss']:.3f}", lr=f"{rows[0]['lr']:.2e}",
+                                img_s=f"{speed:.1f}")
             if done % tc.eval_every == 0 or last:
-                summary, _ = evaluate_lib.evaluate_split(
-                    r.engine, state, config, "val", r.class_names,
-                    num_images=config.eval.num_images)
-                last_val = float(summary["miou"])
-                best_miou = max(best_miou, last_val)
-                if is_main:
-                    files.append_jsonl(workdir / "metrics.jsonl",
-                                       {"step": done, "val_miou": last_val})
-                    _scalars(writer, {"val_miou": last_val}, done)
-                bar.write(f"step {done}: val mIoU {100 * last_val:.2f}%")
+                summaries, _ = evaluate_lib.evaluate_group(
+                    engine, state, base, "val", r.class_names, num_seeds=len(configs),
+                    num_images=base.eval.num_images)
+                for i, summary in enumerate(summaries):
+                    last_val[i] = float(summary["miou"])
+                    best[i] = max(best[i], last_val[i])
+                    if is_main:
+                        files.append_jsonl(Path(workdirs[i]) / "metrics.jsonl",
+                                           {"step": done, "val_miou": last_val[i]})
+                        _scalars(writers[i], {"val_miou": last_val[i]}, done)
+                bar.write(f"step {done}: val mIoU "
+                          + " ".join(f"{100 * v:.2f}%" for v in last_val if v is not None))
             if done % tc.checkpoint_every == 0 or last:
-                _guard(finite, done, workdir)
-                ckpt.save(done, r.engine.get_state(state), loader_state=loader.get_state(),
-                          metrics={"miou": last_val if last_val is not None else -1.0,
-                                   "best_miou": best_miou})
+                _guard(finite, done, workdirs)
+                host_state = engine.get_state(state)
+                for i, (ck, loader) in enumerate(zip(ckpts, loaders, strict=True)):
+                    ck.save(done, seeds_lib.unstack_tree(host_state, i) if vmapped else host_state,
+                            loader_state=loader.get_state(),
+                            metrics={"miou": last_val[i] if last_val[i] is not None else -1.0,
+                                     "best_miou": best[i]})
             bar.update(1)
     finally:
         bar.close()
-        ckpt.wait()
-        if writer is not None:
-            writer.close()
+        for ck in ckpts:
+            ck.wait()
+        for w in writers:
+            if w is not None:
+                w.close()
 
-    result, examples = evaluate_lib.evaluate_split(
-        r.engine, state, config, config.eval.split, r.class_names,
-        num_images=config.eval.num_images, num_vis=config.eval.num_vis)
-    result.update(step=int(tc.steps), checkpoint="last")
-    if is_main:
-        _write_pictures(workdir, result, examples, r.class_table)
-        files.write_json_atomic(workdir / "eval.json", result)
-        print(f"final {config.eval.split} mIoU {100 * result['miou']:.2f}% "
-              f"→ {workdir / 'eval.json'}")
-    ckpt.close()
-    return result
+    results, examples = evaluate_lib.evaluate_group(
+        engine, state, base, base.eval.split, r.class_names, num_seeds=len(configs),
+        num_images=base.eval.num_images, num_vis=base.eval.num_vis)
+    for result, vis, w in zip(results, examples, workdirs, strict=True):
+        result.update(step=int(tc.steps), checkpoint="last")
+        if is_main:
+            _write_pictures(Path(w), result, vis, r.class_table)
+            files.write_json_atomic(Path(w) / "eval.json", result)
+            print(f"final {base.eval.split} mIoU {100 * result['miou']:.2f}% "
+                  f"→ {Path(w) / 'eval.json'}")
+    for ck in ckpts:
+        ck.close()
+    return results
 
 
-def _guard(finite: jax.Array, step: int, workdir: Path) -> None:
+def _guard(finite: jax.Array, step: int, workdirs: Sequence[Path]) -> None:
     if not bool(jax.device_get(finite)):
+        where = ", ".join(str(Path(w) / "checkpoints") for w in workdirs)
         raise TrainingDiverged(
             f"loss or gradients became NaN/inf at or before step {step}; stopped without saving, "
-            f"the last good checkpoint in {workdir / 'checkpoints'} is kept (try a lower train.lr)")
+            f"the last good checkpoint in {where} is kept (try a lower train.lr)")
 
 
 def _tensorboard(workdir: Path) -> Any:
@@ -235,9 +334,12 @@ def load_run(workdir: str | Path, *, checkpoint: str = "best",
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {workdir} a training workdir?")
     config = config_lib.apply_overrides(config_lib.from_json(path.read_text()), list(overrides))
-    r = build_run(config)
+    # The checkpoint holds every weight: no need for (or dependence on) the pretrained file.
+    r = build_run(config_lib.apply_overrides(config, {"model.pretrained": ""}))
+    r.config = config
     which: Any = int(checkpoint) if str(checkpoint).isdigit() else checkpoint
-    state, _, _ = checkpoint_lib.Checkpointer(workdir / "checkpoints").restore(which, r.state)
+    state, _, _ = checkpoint_lib.Checkpointer(workdir / "checkpoints").restore(
+        which, r.engine.get_state(r.state))
     r.state = r.engine.put_state(state)
     return r
 

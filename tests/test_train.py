@@ -1,0 +1,188 @@
+"""End-to-end training: learning, resume == uninterrupted, the NaN guard, seeds in one program,
+and the command line with every workdir artefact."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from sfs_jax import checkpoint as checkpoint_lib
+from sfs_jax import config as config_lib
+from sfs_jax import parallel, train
+
+REPO = Path(__file__).resolve().parents[1]
+
+TINY = {
+    "data.synthetic_size": (48, 64), "data.crop": (48, 64), "data.synthetic_count": 8,
+    "data.batch_size": 2, "data.scale_range": (1.0, 1.0), "data.flip": 0.0,
+    "train.steps": 4, "train.warmup": 1, "train.log_every": 1, "train.eval_every": 2,
+    "train.checkpoint_every": 2, "train.progress": False, "eval.num_images": 2, "eval.num_vis": 2,
+    "model.dcrm.hidden": (8,),
+}
+
+
+def tiny_config(**overrides) -> config_lib.ml_collections.ConfigDict:
+    return config_lib.apply_overrides(config_lib.base_config(), {**TINY, **overrides})
+
+
+def final_params(workdir: Path, config) -> dict:
+    r = train.build_run(config)
+    state, _, _ = checkpoint_lib.Checkpointer(workdir / "checkpoints").restore(
+        "last", r.engine.get_state(r.state))
+    return jax.device_get(state.params)
+
+
+def assert_trees_close(a, b, rtol=1e-5, atol=1e-6):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    assert len(la) == len(lb)
+    for x, y in zip(la, lb, strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+
+
+def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
+    config = tiny_config()
+    straight = tmp_path / "straight"
+    train.run(config, straight)
+
+    # Kill the second run at its third step, after the step-2 checkpoint.
+    real = parallel.create_engine
+    calls = {"n": 0}
+
+    def dying_engine(*args, **kwargs):
+        engine = real(*args, **kwargs)
+        step_fn = engine.train_step
+
+        def step(*a, **k):
+            calls["n"] += 1
+            if calls["n"] == 3:
+                raise KeyboardInterrupt
+            return step_fn(*a, **k)
+
+        engine.train_step = step
+        return engine
+
+    killed = tmp_path / "killed"
+    monkeypatch.setattr(parallel, "create_engine", dying_engine)
+    with pytest.raises(KeyboardInterrupt):
+        train.run(config, killed)
+    monkeypatch.setattr(parallel, "create_engine", real)
+    assert checkpoint_lib.Checkpointer(killed / "checkpoints").all_steps() == [2]
+    assert not (killed / "eval.json").exists()
+
+    train.run(config, killed)  # resumes from step 2
+    assert_trees_close(final_params(straight, config), final_params(killed, config))
+    steps = [json.loads(line)["step"] for line in (killed / "metrics.jsonl").read_text().splitlines()
+             if "loss" in json.loads(line)]
+    assert steps == [1, 2, 3, 4]  # the resumed run re-logged steps 3-4 once, nothing doubled
+    assert json.loads((killed / "eval.json").read_text())["miou"] == pytest.approx(
+        json.loads((straight / "eval.json").read_text())["miou"])
+
+
+def test_nan_guard_keeps_last_good_checkpoint(tmp_path, monkeypatch):
+    config = tiny_config()
+    real = parallel.create_engine
+
+    def poisoned_engine(*args, **kwargs):
+        engine = real(*args, **kwargs)
+        step_fn = engine.train_step
+
+        def step(state, batch, rng):
+            state, metrics = step_fn(state, batch, rng)
+            if int(jax.device_get(state.step)) >= 3:
+                metrics = dict(metrics, loss=metrics["loss"] * np.nan)
+            return state, metrics
+
+        engine.train_step = step
+        return engine
+
+    monkeypatch.setattr(parallel, "create_engine", poisoned_engine)
+    with pytest.raises(train.TrainingDiverged, match="NaN"):
+        train.run(config, tmp_path)
+    assert checkpoint_lib.Checkpointer(tmp_path / "checkpoints").all_steps() == [2]
+    assert not (tmp_path / "eval.json").exists()
+
+
+def test_resume_refuses_a_different_model(tmp_path):
+    train.run(tiny_config(**{"train.steps": 2}), tmp_path)
+    with pytest.raises(ValueError, match="model.name"):
+        train.run(tiny_config(**{"train.steps": 2, "model.name": "swiftnet"}), tmp_path)
+
+
+def test_vmapped_seeds_equal_separate_runs(tmp_path):
+    config = tiny_config(**{"train.steps": 3, "train.eval_every": 3, "train.checkpoint_every": 3,
+                            "train.num_seeds": 2, "seed": 5})
+    summary = train.run(config, tmp_path / "together")
+    assert summary["seeds"] == [5, 6]
+    for seed in (5, 6):
+        single = tiny_config(**{"train.steps": 3, "train.eval_every": 3,
+                                "train.checkpoint_every": 3, "seed": seed})
+        train.run(single, tmp_path / f"alone{seed}")
+        together = tmp_path / "together" / f"seed={seed}"
+        # an ordinary run folder: its own config with its seed, resumable on its own
+        saved = json.loads((together / "config.json").read_text())
+        assert saved["seed"] == seed and saved["train"]["num_seeds"] == 1
+        # equal up to float reassociation in the batched (vmapped) kernels, amplified a little by
+        # BatchNorm over a batch of 2; a wrong seed or data order differs by ~1e-2 (checked below)
+        assert_trees_close(final_params(together, single),
+                           final_params(tmp_path / f"alone{seed}", single), rtol=1e-3, atol=1e-4)
+        assert json.loads((together / "eval.json").read_text())["miou"] == pytest.approx(
+            json.loads((tmp_path / f"alone{seed}" / "eval.json").read_text())["miou"], abs=1e-3)
+    a = final_params(tmp_path / "together" / "seed=5", config)
+    b = final_params(tmp_path / "together" / "seed=6", config)
+    gap = max(float(np.max(np.abs(np.asarray(x) - np.asarray(y))))
+              for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b),
+                              strict=True))
+    assert gap > 1e-2  # different seeds really are different runs
+
+
+@pytest.mark.slow
+def test_small_model_overfits_two_images(tmp_path):
+    """Two fixed synthetic scenes, no augmentation: the training mIoU on them must become high."""
+    config = tiny_config(**{
+        "data.synthetic_count": 2, "data.batch_size": 2, "train.steps": 150, "train.warmup": 10,
+        "train.lr": 0.02, "train.log_every": 50, "train.eval_every": 150,
+        "train.checkpoint_every": 150, "eval.split": "train", "eval.num_images": 2,
+        "train.loss": "ce", "model.dcrm.enabled": False})
+    result = train.run(config, tmp_path)
+    assert result["pixel_accuracy"] > 0.9, result
+    assert result["miou"] > 0.6, result
+
+
+def test_cli_writes_every_artefact(tmp_path):
+    workdir = tmp_path / "run"
+    args = [f"--config.{k}={json.dumps(list(v)) if isinstance(v, tuple) else v}"
+            for k, v in TINY.items()]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, "-m", "sfs_jax.train", *args, "--workdir", str(workdir)],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["workdir"] == str(workdir)
+    config = json.loads((workdir / "config.json").read_text())
+    assert config["train"]["steps"] == 4
+    rows = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4]
+    assert all({"loss", "lr", "images_per_s", "grad_norm"} <= set(r) for r in rows if "loss" in r)
+    assert [r["step"] for r in rows if "val_miou" in r] == [2, 4]
+    result = json.loads((workdir / "eval.json").read_text())
+    assert 0.0 <= result["miou"] <= 1.0 and result["num_images"] == 2
+    assert len(result["iou"]) == 11 and "Traversable curb" in result["iou"]
+    assert sorted(int(p.name) for p in (workdir / "checkpoints").iterdir()
+                  if p.name.isdigit()) == [2, 4]
+    for name in ("training_curves.png", "class_iou.png", "predictions.png"):
+        assert (workdir / "plots" / name).stat().st_size > 1000
+    assert any((workdir / "tb").glob("events.out.tfevents.*"))
+
+
+def test_cli_rejects_unknown_key(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "sfs_jax.train", "--config.train.stepz=3",
+                           "--workdir", str(tmp_path)], cwd=REPO, capture_output=True, text=True,
+                          timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+    assert proc.returncode != 0
+    assert "train.stepz" in proc.stderr + proc.stdout
