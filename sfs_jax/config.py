@@ -48,27 +48,27 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.list_file = ""  # folder datasets: optional '<split>.txt' pattern, '{split}' substituted
     c.data.mask_format = "index"  # index | color
     c.data.id_map = ""  # JSON {source_id: target_id}; unmapped ids become ignore
-    c.data.synthetic_size = (96, 128)  # (h, w) of synthetic scenes
+    c.data.synthetic_size = (64, 96)  # (h, w) of synthetic scenes
     c.data.synthetic_count = 64  # scenes in the synthetic train split (val/test get a quarter)
     c.data.synthetic_seed = 0  # fixes the synthetic dataset independently of the training seed
     c.data.eval_size = ()  # () = full resolution; (h, w) resizes evaluation images
     c.data.train_resize = ()  # optional (h, w) every training image is resized to before augmenting
     c.data.scale_range = (0.5, 2.0)
-    c.data.crop = (96, 128)
+    c.data.crop = (64, 96)
     c.data.flip = 0.5
     c.data.color_jitter = 0.0
-    c.data.batch_size = 8  # global batch
+    c.data.batch_size = 4  # global batch (all devices, all hosts)
     c.data.num_workers = 0
     c.data.prefetch = 2
     c.data.read_threads = 1  # grain reader threads
 
     c.train = ml_collections.ConfigDict()
-    c.train.steps = 600
+    c.train.steps = 400
     c.train.lr = 0.01
     c.train.momentum = 0.9
     c.train.weight_decay = 5e-4
     c.train.power = 0.9
-    c.train.warmup = 50
+    c.train.warmup = 20
     c.train.head_lr_mult = 1.0  # learning-rate multiplier for non-backbone parameters
     c.train.loss = "ohem"  # ohem | ce
     c.train.ohem_thresh = 0.7
@@ -93,18 +93,24 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
-def load_config_file(path: str | Path) -> ml_collections.ConfigDict:
-    """Import a Python config file and call its ``get_config()``."""
+def call_python_file(path: str | Path, function: str, kind: str) -> Any:
+    """Import the Python file ``path`` (a config or sweep file) and return ``function()``'s value;
+    a missing file or function is an error naming the file."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"config file not found: {path}")
-    spec = importlib.util.spec_from_file_location(f"sfs_config_{path.stem}", path)
+        raise FileNotFoundError(f"{kind} file not found: {path}")
+    spec = importlib.util.spec_from_file_location(f"sfs_{kind}_{path.stem}", path)
     module = importlib.util.module_from_spec(spec)
     assert spec.loader is not None
     spec.loader.exec_module(module)
-    if not hasattr(module, "get_config"):
-        raise ValueError(f"config file {path} has no get_config()")
-    return module.get_config()
+    if not hasattr(module, function):
+        raise ValueError(f"{kind} file {path} has no {function}()")
+    return getattr(module, function)()
+
+
+def load_config_file(path: str | Path) -> ml_collections.ConfigDict:
+    """Import a Python config file and call its ``get_config()``."""
+    return call_python_file(path, "get_config", "config")
 
 
 def check_keys(config: ml_collections.ConfigDict, schema: ml_collections.ConfigDict | None = None,

@@ -34,7 +34,6 @@ import argparse
 import dataclasses
 import datetime
 import gc
-import importlib.util
 import itertools
 import json
 import os
@@ -189,16 +188,11 @@ def sweep_from_dict(spec: Any, source: str = "<dict>") -> Sweep:
 
 def load_sweep(path: str | Path) -> Sweep:
     """Import a sweep file and normalise its ``get_sweep()``."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"sweep file not found: {path}")
-    spec = importlib.util.spec_from_file_location(f"sfs_sweep_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(module)
-    if not hasattr(module, "get_sweep"):
-        raise SweepError(f"sweep file {path} has no get_sweep()")
-    return sweep_from_dict(module.get_sweep(), source=str(path))
+    try:
+        value = config_lib.call_python_file(path, "get_sweep", "sweep")
+    except ValueError as e:
+        raise SweepError(str(e)) from e
+    return sweep_from_dict(value, source=str(path))
 
 
 def resolve_path(path: str | Path, source: str = "") -> Path:
