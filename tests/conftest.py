@@ -13,6 +13,8 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import pytest  # noqa: E402
 
+pytest.register_assert_rewrite("_model_helpers")
+
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 CAMVID = SHARED_DATA / "CamVid"
 

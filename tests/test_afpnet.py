@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
-import math
-
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _model_helpers import (
+    assert_every_parameter_gets_a_gradient,
+    created_at_odd_size,
+    filled_variables,
+)
 
 import sfs_jax.models
 import sfs_jax.models.afpnet as afpnet
@@ -33,28 +36,9 @@ def _np_cascade(x: np.ndarray, levels: int) -> list[np.ndarray]:
     return out
 
 
-def _filled_variables(net: nn.Module, *args) -> dict:
-    """Variables of the net's shapes filled from NumPy (He-normal kernels, unit BN): much cheaper
-    than compiling ``init``, and all a gradient-flow check needs."""
-    rng = np.random.default_rng(0)
-
-    def fill(path, s):
-        name = path[-1].key
-        if name == "kernel":
-            std = math.sqrt(2.0 / math.prod(s.shape[:-1]))
-            return jnp.asarray(rng.normal(size=s.shape).astype(np.float32) * std)
-        return jnp.ones(s.shape) if name in ("scale", "var") else jnp.zeros(s.shape)
-
-    shapes = jax.eval_shape(net.init, jax.random.key(0), *args)
-    return jax.tree_util.tree_map_with_path(fill, shapes)
-
-
 @pytest.mark.parametrize("dcrm", [None, {"pool": 4}])
 def test_create_afpnet_shapes_at_odd_size(dcrm):
-    model = sfs_jax.models.create("afpnet", 11, dcrm=dcrm)
-    x = jnp.zeros((2, 67, 93, 3), jnp.uint8)
-    (logits, aux), variables = jax.eval_shape(
-        lambda k: model.init_with_output(k, x, True), jax.random.key(0))
+    (logits, aux), variables = created_at_odd_size("afpnet", dcrm)
     assert logits.shape == (2, 67, 93, 11) and logits.dtype == jnp.float32
     assert [a.shape for a in aux] == [(2, 67, 93, 11)] * 2
     assert ("dcrm" in variables["params"]) == (dcrm is not None)
@@ -94,7 +78,7 @@ def test_cppm_feeds_its_level_convs_the_cascade():
     """Record the inputs of CPPM's level convolutions and compare them with the NumPy cascade."""
     x = np.random.default_rng(1).normal(size=(2, 5, 9, 8)).astype(np.float32)
     cppm = afpnet.CPPM(width=16, levels=4)
-    variables = _filled_variables(cppm, jnp.asarray(x))
+    variables = filled_variables(cppm, jnp.asarray(x))
     seen: dict[str, np.ndarray] = {}
 
     def record(next_fun, args, kwargs, context):
@@ -115,7 +99,7 @@ def test_cppm_feeds_its_level_convs_the_cascade():
 def test_lmm_output_follows_the_skip_resolution():
     lmm = afpnet.LMM(width=8, key_dim=4)
     low, skip = jnp.ones((1, 3, 4, 8)), jnp.ones((1, 5, 8, 6))
-    variables = _filled_variables(lmm, low, skip)
+    variables = filled_variables(lmm, low, skip)
     assert jax.eval_shape(lmm.apply, variables, low, skip).shape == (1, 5, 8, 8)
     with pytest.raises(ValueError, match="integer stride"):
         jax.eval_shape(lmm.apply, variables, low, jnp.ones((1, 4, 8, 6)))
@@ -125,17 +109,10 @@ def test_lmm_output_follows_the_skip_resolution():
 def test_every_afpnet_parameter_gets_a_gradient():
     net = afpnet.AFPNet(num_classes=3, width=16, key_dim=8)
     x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 35, 45, 3)).astype(np.float32))
-    variables = _filled_variables(net, x)
     rng = np.random.default_rng(3)
 
-    def loss(params):
-        (logits, aux), _ = net.apply({"params": params, "batch_stats": variables["batch_stats"]},
-                                     x, True, mutable=["batch_stats"])
+    def objective(logits, aux):
         outs = (logits, *aux)
         return sum(jnp.sum(o * rng.normal(size=o.shape).astype(np.float32)) for o in outs)
 
-    grads = jax.jit(jax.grad(loss))(variables["params"])
-    flat = jax.tree_util.tree_flatten_with_path(grads)[0]
-    dead = [jax.tree_util.keystr(p) for p, g in flat if not np.any(np.asarray(g) != 0)]
-    assert not dead, f"parameters without gradient: {dead}"
-    assert all(np.all(np.isfinite(np.asarray(g))) for _, g in flat)
+    assert_every_parameter_gets_a_gradient(net, x, objective)

@@ -7,18 +7,13 @@ import json
 import flax.linen as nn
 import jax.numpy as jnp
 import pytest
+from _model_helpers import StandInNet
 
 from sfs_jax import benchmark, models
 
 
-class _TinyNet(nn.Module):
+class _TinyNet(StandInNet):
     """One strided conv: logits at stride 2, no auxiliary heads (compiles in a blink)."""
-
-    num_classes: int
-    backbone: str = "resnet18"
-    width: int = 8
-    axis_name: str | None = None
-    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x, train):

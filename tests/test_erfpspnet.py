@@ -9,29 +9,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _model_helpers import assert_every_parameter_gets_a_gradient, created_at_odd_size
 
-import sfs_jax.models
 import sfs_jax.models.erfpspnet as erf
 from sfs_jax.models.layers import ConvBNReLU
 
 torch = pytest.importorskip("torch")
 tnn = torch.nn
-
-
-def _filled_variables(net: nn.Module, *args) -> dict:
-    """Variables of the net's shapes filled from NumPy (He-normal kernels, unit BN): much cheaper
-    than compiling ``init``, and all a gradient-flow check needs."""
-    rng = np.random.default_rng(0)
-
-    def fill(path, s):
-        name = path[-1].key
-        if name == "kernel":
-            std = math.sqrt(2.0 / math.prod(s.shape[:-1]))
-            return jnp.asarray(rng.normal(size=s.shape).astype(np.float32) * std)
-        return jnp.ones(s.shape) if name in ("scale", "var") else jnp.zeros(s.shape)
-
-    shapes = jax.eval_shape(net.init, jax.random.key(0), *args)
-    return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
 # ----------------------------------------------------------------- PyTorch reference (ERFNet code)
@@ -148,11 +132,8 @@ def test_encoder_parameters_match_erfnet_less_the_dropped_biases():
 
 @pytest.mark.parametrize("dcrm", [None, {"pool": 4}])
 def test_create_erfpspnet_shapes_at_odd_size(dcrm):
-    model = sfs_jax.models.create("erfpspnet", 11, dcrm=dcrm)
-    x = jnp.zeros((2, 67, 93, 3), jnp.uint8)
-    (logits, aux), variables = jax.eval_shape(
-        lambda k: model.init_with_output(k, x, True),
-        {"params": jax.random.key(0), "dropout": jax.random.key(1)})
+    (logits, aux), variables = created_at_odd_size(
+        "erfpspnet", dcrm, rngs={"params": jax.random.key(0), "dropout": jax.random.key(1)})
     assert logits.shape == (2, 67, 93, 11) and aux == ()
     assert ("dcrm" in variables["params"]) == (dcrm is not None)
 
@@ -208,17 +189,6 @@ def test_dropout_drops_whole_channels_and_only_in_training():
 def test_every_erfpspnet_parameter_gets_a_gradient():
     net = erf.ERFPSPNet(num_classes=3)
     x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 35, 37, 3)).astype(np.float32))
-    variables = _filled_variables(net, x)
     w = jnp.asarray(np.random.default_rng(4).normal(size=(2, 5, 5, 3)).astype(np.float32))
-
-    def loss(params):
-        (logits, _), _ = net.apply({"params": params, "batch_stats": variables["batch_stats"]},
-                                   x, True, mutable=["batch_stats"],
-                                   rngs={"dropout": jax.random.key(5)})
-        return jnp.sum(logits * w)
-
-    grads = jax.jit(jax.grad(loss))(variables["params"])
-    flat = jax.tree_util.tree_flatten_with_path(grads)[0]
-    dead = [jax.tree_util.keystr(p) for p, g in flat if not np.any(np.asarray(g) != 0)]
-    assert not dead, f"parameters without gradient: {dead}"
-    assert all(np.all(np.isfinite(np.asarray(g))) for _, g in flat)
+    assert_every_parameter_gets_a_gradient(net, x, lambda logits, _: jnp.sum(logits * w),
+                                           rngs={"dropout": jax.random.key(5)})

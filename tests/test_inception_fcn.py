@@ -4,13 +4,16 @@ from __future__ import annotations
 
 import math
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _model_helpers import (
+    assert_every_parameter_gets_a_gradient,
+    created_at_odd_size,
+    filled_variables,
+)
 
-import sfs_jax.models
 import sfs_jax.models.inception_fcn as inc
 from sfs_jax.models.layers import resize
 
@@ -19,32 +22,13 @@ from sfs_jax.models.layers import resize
 TORCHVISION_FEATURES = 27_161_264 - 2_049_000 - 3_326_696
 
 
-def _filled_variables(net: nn.Module, *args) -> dict:
-    """Variables of the net's shapes filled from NumPy (He-normal kernels, unit BN): much cheaper
-    than compiling ``init``, and all a gradient-flow check needs."""
-    rng = np.random.default_rng(0)
-
-    def fill(path, s):
-        name = path[-1].key
-        if name == "kernel":
-            std = math.sqrt(2.0 / math.prod(s.shape[:-1]))
-            return jnp.asarray(rng.normal(size=s.shape).astype(np.float32) * std)
-        return jnp.ones(s.shape) if name in ("scale", "var") else jnp.zeros(s.shape)
-
-    shapes = jax.eval_shape(net.init, jax.random.key(0), *args)
-    return jax.tree_util.tree_map_with_path(fill, shapes)
-
-
 def _count(tree) -> int:
     return sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(tree))
 
 
 @pytest.mark.parametrize("dcrm", [None, {"pool": 4}])
 def test_create_inception_fcn_shapes_at_odd_size(dcrm):
-    model = sfs_jax.models.create("inception_fcn", 11, dcrm=dcrm)
-    x = jnp.zeros((2, 67, 93, 3), jnp.uint8)
-    (logits, aux), variables = jax.eval_shape(
-        lambda k: model.init_with_output(k, x, True), jax.random.key(0))
+    (logits, aux), variables = created_at_odd_size("inception_fcn", dcrm)
     assert logits.shape == (2, 67, 93, 11) and aux == ()
     assert ("dcrm" in variables["params"]) == (dcrm is not None)
 
@@ -76,7 +60,7 @@ def test_width_multiplier_scales_every_width():
 def test_fcn8s_fusion_sums_upsampled_coarser_scores():
     net = inc.InceptionFCN(num_classes=3, width_mult=0.1)
     x = jnp.asarray(np.random.default_rng(0).normal(size=(1, 35, 37, 3)).astype(np.float32))
-    variables = _filled_variables(net, x)
+    variables = filled_variables(net, x)
     (logits, _), state = jax.jit(
         lambda v: net.apply(v, x, capture_intermediates=True, mutable=["intermediates"]))(
         variables)
@@ -92,16 +76,5 @@ def test_fcn8s_fusion_sums_upsampled_coarser_scores():
 def test_every_inception_fcn_parameter_gets_a_gradient():
     net = inc.InceptionFCN(num_classes=3, width_mult=0.25)
     x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 35, 37, 3)).astype(np.float32))
-    variables = _filled_variables(net, x)
     w = jnp.asarray(np.random.default_rng(2).normal(size=(2, 5, 5, 3)).astype(np.float32))
-
-    def loss(params):
-        (logits, _), _ = net.apply({"params": params, "batch_stats": variables["batch_stats"]},
-                                   x, True, mutable=["batch_stats"])
-        return jnp.sum(logits * w)
-
-    grads = jax.jit(jax.grad(loss))(variables["params"])
-    flat = jax.tree_util.tree_flatten_with_path(grads)[0]
-    dead = [jax.tree_util.keystr(p) for p, g in flat if not np.any(np.asarray(g) != 0)]
-    assert not dead, f"parameters without gradient: {dead}"
-    assert all(np.all(np.isfinite(np.asarray(g))) for _, g in flat)
+    assert_every_parameter_gets_a_gradient(net, x, lambda logits, _: jnp.sum(logits * w))

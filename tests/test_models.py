@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
+from _model_helpers import StandInNet
 
 from sfs_jax import config, models
 from sfs_jax.models import DCRMConfig, SegmentationModel, create, create_from_config, register
@@ -55,14 +56,8 @@ def images(h: int, w: int, batch: int = 1, seed: int = 0) -> jax.Array:
     return jnp.asarray(np.random.default_rng(seed).integers(0, 256, (batch, h, w, 3), np.uint8))
 
 
-class TinyNet(nn.Module):
+class TinyNet(StandInNet):
     """A stride-4 stand-in network (cheap to compile) for testing the wrapper."""
-
-    num_classes: int
-    backbone: str = "resnet18"
-    width: int = 8
-    axis_name: str | None = None
-    dtype: jnp.dtype = jnp.float32
 
     @nn.compact
     def __call__(self, x, train=False):

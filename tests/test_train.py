@@ -78,8 +78,8 @@ def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
 
     train.run(config, killed)  # resumes from step 2
     assert_trees_close(final_params(straight, config), final_params(killed, config))
-    steps = [json.loads(line)["step"] for line in (killed / "metrics.jsonl").read_text().splitlines()
-             if "loss" in json.loads(line)]
+    rows = [json.loads(line) for line in (killed / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in rows if "loss" in r]
     assert steps == [1, 2, 3, 4]  # the resumed run re-logged steps 3-4 once, nothing doubled
     assert json.loads((killed / "eval.json").read_text())["miou"] == pytest.approx(
         json.loads((straight / "eval.json").read_text())["miou"])
