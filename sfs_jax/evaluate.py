@@ -34,10 +34,13 @@ def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names
     shape = (num_seeds, num_classes, num_classes) if vmapped else (num_classes, num_classes)
     confusion = jnp.zeros(shape, jnp.int32)
     examples: list[list[tuple]] = [[] for _ in range(num_seeds)]
-    count = 0
     start = time.perf_counter()
+    source = data_lib.build_source(config.data, split)
+    # Every process evaluates its share; together they cover exactly these images.
+    count = len(source) if num_images <= 0 else min(num_images, len(source))
     batches = data_lib.eval_batches(config.data, split, process_index=jax.process_index(),
-                                    process_count=jax.process_count(), num_images=num_images)
+                                    process_count=jax.process_count(), num_images=num_images,
+                                    source=source)
     for batch in tqdm(batches, desc=f"eval {split}", disable=not progress, leave=False,
                       unit="batch"):
         cm, pred = engine.eval_step(state, engine.put_batch(batch))
@@ -45,11 +48,11 @@ def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names
         if len(examples[0]) < num_vis:
             pred = np.asarray(jax.device_get(pred))
             pred = pred if vmapped else pred[None]
-            take = min(len(batch["image"]), num_vis - len(examples[0]))
+            real = [i for i, name in enumerate(batch["name"]) if name is not None]
+            take = real[: num_vis - len(examples[0])]
             for s in range(num_seeds):
                 examples[s].extend((np.asarray(batch["image"][i]), np.asarray(batch["label"][i]),
-                                    pred[s, i]) for i in range(take))
-        count += len(batch["image"])
+                                    pred[s, i]) for i in take)
     cm_host = np.asarray(jax.device_get(confusion)).astype(np.int64)
     cm_host = cm_host if vmapped else cm_host[None]
     seconds = round(time.perf_counter() - start, 3)
@@ -92,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     summary, _ = evaluate_split(run.engine, run.state, run.config, args.split, run.class_names,
                                 num_images=args.num_images, progress=True)
     summary["checkpoint"] = args.checkpoint
-    summary["step"] = int(jax.device_get(run.state.step))
+    summary["step"] = int(jax.device_get(run.engine.get_state(run.state).step))
     out = Path(args.out) if args.out else workdir / "eval.json"
     if jax.process_index() == 0:
         files.write_json_atomic(out, summary)

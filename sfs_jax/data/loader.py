@@ -21,6 +21,7 @@ from typing import Any
 import grain.python as grain
 import numpy as np
 
+from sfs_jax.classes import IGNORE
 from sfs_jax.data.transforms import AugmentConfig, augment, eval_transform
 
 _STATE_KEYS = ("seed", "global_batch", "num_records")
@@ -235,7 +236,10 @@ def eval_batches(data_config: Any, split: str, *, process_index: int = 0, proces
 
     Batches of 1, or of ``batch_size`` (default ``data.batch_size // process_count``) when every
     image has one size (``data.eval_size`` is set, or the source's images share a size). Host
-    ``p`` takes images ``p, p + P, ...``; ``num_images`` > 0 keeps only the first ones.
+    ``p`` takes images ``p, p + P, ...``; ``num_images`` > 0 keeps only the first ones. Every host
+    yields the same number of batches of the same sizes (a collective evaluation would otherwise
+    wait forever for the host that ran out): a host with one image fewer repeats an image with
+    every label set to ``IGNORE`` and name ``None``, which counts nowhere.
     """
     from sfs_jax.data import build_source
 
@@ -248,9 +252,16 @@ def eval_batches(data_config: Any, split: str, *, process_index: int = 0, proces
         batch_size = max(1, int(data_config.batch_size) // process_count) if fixed else 1
     total = len(source) if num_images <= 0 else min(num_images, len(source))
     indices = list(range(process_index, total, process_count))
+    per_host = -(-total // process_count)
+    padding = [None] * (per_host - len(indices)) if total else []
+    indices = indices + padding
     for start in range(0, len(indices), batch_size):
-        items = [eval_transform(source[i], size or None)
-                 for i in indices[start:start + batch_size]]
+        items = []
+        for i in indices[start:start + batch_size]:
+            item = eval_transform(source[0 if i is None else i], size or None)
+            if i is None:
+                item = {**item, "label": np.full_like(item["label"], IGNORE), "name": None}
+            items.append(item)
         yield {"image": np.stack([it["image"] for it in items]),
                "label": np.stack([it["label"] for it in items]).astype(np.int32),
                "name": [it["name"] for it in items]}
