@@ -63,7 +63,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.read_threads = 1  # grain reader threads
 
     c.train = ml_collections.ConfigDict()
-    c.train.steps = 400
+    c.train.steps = 300
     c.train.lr = 0.01
     c.train.momentum = 0.9
     c.train.weight_decay = 5e-4
@@ -76,8 +76,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.aux_weight = 1.0
     c.train.dtype = "float32"  # float32 | bfloat16 (compute; parameters stay float32)
     c.train.log_every = 20
-    c.train.eval_every = 200
-    c.train.checkpoint_every = 200
+    c.train.eval_every = 150
+    c.train.checkpoint_every = 150
     c.train.keep = 2  # last k checkpoints kept (the best by mIoU is kept as well)
     c.train.num_seeds = 1  # >1: train that many seeds at once with jax.vmap
     c.train.progress = True
