@@ -126,8 +126,12 @@ def test_eval_batches_synthetic_and_fixed_size():
     np.testing.assert_array_equal(batches[0]["label"][1], src[1]["label"])
     hosts = [list(data.eval_batches(cfg, "val", process_index=p, process_count=2))
              for p in range(2)]
-    names = sorted(n for h in hosts for b in h for n in b["name"])
+    names = sorted(n for h in hosts for b in h for n in b["name"] if n is not None)
     assert names == sorted(batches[0]["name"])
+    # 3 scenes on 2 hosts: both yield batches of the same sizes; host 1 pads with an ignored image
+    assert [len(b["name"]) for b in hosts[0]] == [len(b["name"]) for b in hosts[1]] == [2]
+    pad = hosts[1][0]
+    assert pad["name"][1] is None and np.all(pad["label"][1] == 255)
     resized = list(data.eval_batches(_cfg(eval_size=(24, 32)), "test", batch_size=2))
     assert [b["image"].shape for b in resized] == [(2, 24, 32, 3), (1, 24, 32, 3)]
     assert list(data.eval_batches(cfg, "val", num_images=1))[0]["name"] == [src[0]["name"]]

@@ -103,7 +103,10 @@ def test_eval_resize_and_identity():
 
 
 def test_augment_config_from_data_config():
-    cfg = T.AugmentConfig.from_data_config(base_config().data)
+    data_config = apply_overrides(base_config(), {"data.crop": (96, 128),
+                                                  "data.scale_range": (0.5, 2.0),
+                                                  "data.flip": 0.5}).data
+    cfg = T.AugmentConfig.from_data_config(data_config)
     assert cfg.crop == (96, 128) and cfg.scale_range == (0.5, 2.0) and cfg.flip == 0.5
     bad = apply_overrides(base_config(), {"data.crop": (0, 10)}).data
     with pytest.raises(ValueError, match="data.crop"):
