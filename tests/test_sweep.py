@@ -78,13 +78,20 @@ def test_expand_crosses_seeds_and_layers_overrides():
 
 
 def test_table_sweep_files_expand_to_the_papers_sizes():
-    sizes = {"table1_dcrm": 30, "table2_ablation": 20, "table4_hparams": 35}
+    sizes = {"table1_dcrm": 30, "table2_ablation": 20, "table3_compare": 45,
+             "table4_hparams": 35}
     for name, size in sizes.items():
         sweep = sweep_lib.load_sweep(REPO / "experiments" / f"{name}.py")
         runs = sweep_lib.expand(sweep)
         assert len(runs) == size, name
         configs = sweep_lib.build_configs(sweep, runs)
         assert len(configs) == size
+    t3 = sweep_lib.load_sweep(REPO / "experiments" / "table3_compare.py")
+    nets = {(c.model.name, c.model.dcrm.enabled)
+            for c in sweep_lib.build_configs(t3, sweep_lib.expand(t3)).values()}
+    assert nets == {("bisenet", True), ("swiftnet", True), ("afpnet", True),
+                    *((n, d) for n in ("segnet", "inception_fcn", "erfpspnet")
+                      for d in (False, True))}
     t4 = sweep_lib.load_sweep(REPO / "experiments" / "table4_hparams.py")
     settings = {(c.train.lr, c.train.weight_decay, c.train.power)
                 for c in sweep_lib.build_configs(t4, sweep_lib.expand(t4)).values()}
