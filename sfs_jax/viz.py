@@ -38,6 +38,16 @@ def overlay(image: np.ndarray, label: np.ndarray, colors: np.ndarray, alpha: flo
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
+def _save(fig: plt.Figure, out_path: str | Path, dpi: int) -> Path:
+    """Write ``fig`` (creating the folder) and free it: figures are never left open."""
+    fig.tight_layout()
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_path, dpi=dpi)
+    plt.close(fig)
+    return out_path
+
+
 def read_metrics(path: str | Path) -> list[dict]:
     path = Path(path)
     if not path.is_file():
@@ -72,12 +82,7 @@ def plot_training_curves(metrics_path: str | Path, out_path: str | Path) -> Path
         ax.set_title(title)
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
-    fig.tight_layout()
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=110)
-    plt.close(fig)
-    return out_path
+    return _save(fig, out_path, dpi=110)
 
 
 def plot_class_iou(iou: Mapping[str, float | None], out_path: str | Path,
@@ -99,12 +104,7 @@ def plot_class_iou(iou: Mapping[str, float | None], out_path: str | Path,
     ax.set_xlim(0, 105)
     ax.set_xlabel("IoU (%)")
     ax.set_title(title)
-    fig.tight_layout()
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=110)
-    plt.close(fig)
-    return out_path
+    return _save(fig, out_path, dpi=110)
 
 
 def plot_prediction_grid(images: Sequence[np.ndarray], labels: Sequence[np.ndarray],
@@ -122,9 +122,4 @@ def plot_prediction_grid(images: Sequence[np.ndarray], labels: Sequence[np.ndarr
             axes[i, j].set_axis_off()
             if i == 0:
                 axes[i, j].set_title(title)
-    fig.tight_layout()
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=100)
-    plt.close(fig)
-    return out_path
+    return _save(fig, out_path, dpi=100)
