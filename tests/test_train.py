@@ -147,7 +147,7 @@ def test_vmapped_seeds_equal_separate_runs(tmp_path):
         assert max(errors) < 1e-2, max(errors)
     seeds_apart = leaf_errors(final_params(tmp_path / "together" / "seed=5", config),
                               final_params(tmp_path / "together" / "seed=6", config))
-    assert np.median(seeds_apart) > 5e-2  # different seeds really are different runs
+    assert max(seeds_apart) > 5e-2  # other seeds: other kernels (BatchNorm leaves start equal)
 
 
 @pytest.mark.slow
