@@ -7,13 +7,14 @@ logits; ``IGNORE`` (255) marks pixels left out of the loss and the metrics.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from sfs_jax.files import read_json_or_yaml
 
 IGNORE = 255
 """Label value of pixels that take no part in the loss or the metrics."""
@@ -197,18 +198,7 @@ def load_class_table(path: str | Path) -> ClassTable:
     """Read a table from JSON or YAML: a list of ``{id, name, color, traversable}`` or a mapping
     ``{name, classes: [...], ignore_color}``. Errors name the file and the offending entry."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"class table file not found: {path}")
-    text = path.read_text()
-    try:
-        if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-    except Exception as e:  # noqa: BLE001 - any parse error becomes one message naming the file
-        raise ValueError(f"class table {path}: cannot parse: {e}") from e
+    data = read_json_or_yaml(path, "class table")
     return ClassTable.from_dict(data, name=path.stem, source=f"class table {path}")
 
 

@@ -185,14 +185,15 @@ def to_json(config: ml_collections.ConfigDict) -> str:
 def from_json(text: str) -> ml_collections.ConfigDict:
     """Rebuild a config saved with ``to_json`` (lists become tuples where the schema has them)."""
     data = json.loads(text)
-    return apply_overrides(base_config(), _flatten(data))
+    return apply_overrides(base_config(), flatten(data))
 
 
-def _flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"a": {"b": 1}}`` → ``{"a.b": 1}`` (the dotted keys overrides use)."""
     out: dict[str, Any] = {}
-    for key, value in data.items():
+    for key, value in tree.items():
         if isinstance(value, Mapping):
-            out.update(_flatten(value, f"{prefix}{key}."))
+            out.update(flatten(value, f"{prefix}{key}."))
         else:
             out[f"{prefix}{key}"] = value
     return out

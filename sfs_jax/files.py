@@ -56,3 +56,20 @@ def truncate_jsonl(path: str | Path, max_step: int) -> None:
     keep = [line for line in path.read_text().splitlines()
             if line.strip() and json.loads(line).get("step", 0) <= max_step]
     write_text_atomic(path, "".join(line + "\n" for line in keep))
+
+
+def read_json_or_yaml(path: str | Path, what: str) -> Any:
+    """Parse a ``.yaml``/``.yml`` or JSON file; a missing or unparsable file is one error naming
+    ``what`` and the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} file not found: {path}")
+    try:
+        text = path.read_text()
+        if path.suffix.lower() in (".yaml", ".yml"):
+            import yaml
+
+            return yaml.safe_load(text)
+        return json.loads(text)
+    except Exception as e:  # noqa: BLE001 - any parse error becomes one message naming the file
+        raise ValueError(f"{what} {path}: cannot parse: {e}") from e

@@ -50,6 +50,7 @@ import ml_collections
 
 from sfs_jax import config as config_lib
 from sfs_jax import files
+from sfs_jax.config import flatten
 
 RunFn = Callable[[ml_collections.ConfigDict, Path], Any]
 
@@ -334,17 +335,6 @@ def build_configs(sweep: Sweep, runs: Sequence[RunSpec], base: str | Path | None
 
 def _now() -> str:
     return datetime.datetime.now().isoformat(timespec="seconds")
-
-
-def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """``{"a": {"b": 1}}`` → ``{"a.b": 1}`` (the dotted keys overrides use)."""
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        if isinstance(value, Mapping):
-            out.update(flatten(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def _flat(config: ml_collections.ConfigDict) -> dict[str, Any]:

@@ -15,7 +15,6 @@ front of the robot is.
 
 from __future__ import annotations
 
-import json
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from sfs_jax.classes import IGNORE, ClassTable
+from sfs_jax.files import read_json_or_yaml
 
 NOT_TRAVERSABLE, CAUTION, TRAVERSABLE, UNKNOWN = 0, 1, 2, 255
 LEVELS = ("not_traversable", "caution", "traversable")  # index = map value
@@ -110,18 +110,7 @@ class Policy:
 def load_policy(path: str | Path) -> Policy:
     """Read a policy from YAML or JSON; errors name the file."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"traversability policy not found: {path}")
-    try:
-        text = path.read_text()
-        if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
-
-            data = yaml.safe_load(text)
-        else:
-            data = json.loads(text)
-    except Exception as e:  # noqa: BLE001 - any parse error becomes one message naming the file
-        raise ValueError(f"traversability policy {path}: cannot parse: {e}") from e
+    data = read_json_or_yaml(path, "traversability policy")
     return Policy.from_dict(data, source=f"traversability policy {path}")
 
 
