@@ -21,6 +21,11 @@ What is measured, and why that way:
 training step's steps/s at the config's batch and crop (a ratio below 1 means the step waits;
 ``latency_ms`` / ``fps`` are then the training step's).
 
+``--what seeds --seeds S`` measures ``train.num_seeds = S``: one training step of S seeds in one
+program, with ``train.seed_batching`` 'vmap' and 'map', against S steps of one seed (what S
+sequential runs do), timed in rotating rounds; the ratios are the throughput gains
+(``latency_ms`` / ``fps`` are then the faster batching's, images of all seeds counted).
+
 It prints a table, then ONE JSON object as the last line (``model``, ``height``, ``width``,
 ``batch``, ``latency_ms``, ``fps`` and the rest; ``vanilla`` and ``dcrm_overhead`` with
 ``--compare-vanilla``).
@@ -29,6 +34,7 @@ It prints a table, then ONE JSON object as the last line (``model``, ``height``,
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -89,9 +95,12 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
     p.add_argument("--matmul-size", type=int, default=2048,
                    help="size of the float32 matmul timed as the machine's ceiling (0: skip)")
     p.add_argument("--num-classes", type=int, help="default: the config's class table")
-    p.add_argument("--what", choices=("model", "loader"), default="model")
+    p.add_argument("--what", choices=("model", "loader", "seeds"), default="model")
+    p.add_argument("--seeds", type=int, default=5, help="seeds trained at once (--what seeds)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(rest)
+    if args.seeds < 2:
+        p.error("--seeds must be >= 2")
     if args.runs < 1 or args.warmup < 0 or args.batch < 1 or args.height < 1 or args.width < 1:
         p.error("--runs, --batch, --height and --width must be >= 1 and --warmup >= 0")
     return args, overrides
@@ -201,6 +210,7 @@ def _dcrm_info(config: ml_collections.ConfigDict) -> dict[str, Any]:
     if not d.enabled:
         return {"enabled": False}
     return {"enabled": True, "filter": d.filter, "asn": bool(d.asn), "pool": int(d.pool),
+            "upsample": d.upsample, "hidden": [int(h) for h in d.hidden],
             "placement": d.placement}
 
 
@@ -309,6 +319,72 @@ def benchmark_loader(config: ml_collections.ConfigDict, args: argparse.Namespace
             "latency_ms": 1e3 * step_s, "fps": bs / step_s, "runs": args.runs}
 
 
+def benchmark_seeds(config: ml_collections.ConfigDict, args: argparse.Namespace
+                    ) -> dict[str, Any]:
+    """One vmapped step of S seeds vs S single-seed steps, on the config's batch and crop."""
+    from sfs_jax import data as data_lib
+    from sfs_jax import seeds as seeds_lib
+    from sfs_jax import train as train_lib
+
+    num_seeds = args.seeds
+    iterator = iter(data_lib.make_train_loader(config.data, config.seed, num_steps=num_seeds))
+    batches = [next(iterator) for _ in range(num_seeds)]
+    single = train_lib.build_run(config)
+    one_batches = [single.engine.put_batch(b) for b in batches]
+    states = {"single": single.state}
+    key = jax.random.key(args.seed)
+    keys = jax.random.split(key, num_seeds)
+    together = {}
+    for batching in seeds_lib.SEED_BATCHING:
+        cfg = config_lib.apply_overrides(config, {"train.seed_batching": batching})
+        run = train_lib.build_run(cfg, seeds=[config.seed + k for k in range(num_seeds)])
+        together[batching] = (run.engine, run.engine.put_batches(batches))
+        states[batching] = run.state
+
+    def run_single() -> float:  # S steps: the work S sequential runs do per step
+        start = time.perf_counter()
+        for k in range(num_seeds):
+            states["single"], m = single.engine.train_step(states["single"], one_batches[k],
+                                                           keys[k])
+        jax.block_until_ready(m)
+        return time.perf_counter() - start
+
+    def run_together(batching: str) -> float:
+        engine, stacked = together[batching]
+        start = time.perf_counter()
+        states[batching], m = engine.train_step(states[batching], stacked, keys)
+        jax.block_until_ready(m)
+        return time.perf_counter() - start
+
+    candidates = {"single": run_single, **{b: functools.partial(run_together, b)
+                                           for b in seeds_lib.SEED_BATCHING}}
+    times: dict[str, list[float]] = {name: [] for name in candidates}
+    names = list(candidates)
+    for r in range(args.warmup + args.runs):
+        shift = r % len(names)
+        for name in names[shift:] + names[:shift]:
+            t = candidates[name]()
+            if r >= args.warmup:
+                times[name].append(t)
+    seconds = {name: statistics.median(ts) for name, ts in times.items()}
+    bs = int(config.data.batch_size)
+    images = num_seeds * bs
+    result: dict[str, Any] = {
+        "what": "seeds", "model": config.model.name, "seeds": num_seeds, "batch": bs,
+        "height": int(config.data.crop[0]), "width": int(config.data.crop[1]),
+        "sequential_ms_per_step": 1e3 * seconds["single"],
+        "sequential_images_per_s": images / seconds["single"]}
+    for b in seeds_lib.SEED_BATCHING:
+        result[f"{b}_ms_per_step"] = 1e3 * seconds[b]
+        result[f"{b}_images_per_s"] = images / seconds[b]
+        result[f"{b}_speedup"] = seconds["single"] / seconds[b]
+    best = min(seeds_lib.SEED_BATCHING, key=seconds.__getitem__)
+    result.update(best_batching=best, latency_ms=1e3 * seconds[best], fps=images / seconds[best],
+                  runs=args.runs, device={"platform": jax.devices()[0].platform,
+                                          "count": jax.device_count()})
+    return result
+
+
 # ----------------------------------------------------------------------------- output
 
 
@@ -323,6 +399,16 @@ def format_table(result: dict[str, Any]) -> str:
                 f"{result['step_images_per_s']:.1f} img/s (batch {result['batch']}, "
                 f"{result['height']}×{result['width']}): loader/step throughput ratio "
                 f"{result['loader_to_step_ratio']:.2f} (below 1: the step waits for data)")
+    if result.get("what") == "seeds":
+        lines = [f"{result['seeds']} seeds, batch {result['batch']}, {result['height']}×"
+                 f"{result['width']}, ms per step of all seeds:",
+                 f"  sequential runs {result['sequential_ms_per_step']:8.0f} ms "
+                 f"({result['sequential_images_per_s']:.1f} img/s)"]
+        for b in ("vmap", "map"):
+            lines.append(f"  seed_batching={b:4s} {result[f'{b}_ms_per_step']:6.0f} ms "
+                         f"({result[f'{b}_images_per_s']:.1f} img/s, "
+                         f"{result[f'{b}_speedup']:.2f}× sequential)")
+        return "\n".join(lines)
     rows = [("DCRM" if result["dcrm"]["enabled"] else "vanilla", result)]
     if "vanilla" in result:
         rows.append(("vanilla", result["vanilla"]))
@@ -353,6 +439,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         config = load_config(args, overrides)
         if args.what == "loader":
             result = benchmark_loader(config, args)
+        elif args.what == "seeds":
+            result = benchmark_seeds(config, args)
         else:
             from sfs_jax import classes
 

@@ -79,7 +79,8 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.eval_every = 150
     c.train.checkpoint_every = 150
     c.train.keep = 2  # last k checkpoints kept (the best by mIoU is kept as well)
-    c.train.num_seeds = 1  # >1: train that many seeds at once with jax.vmap
+    c.train.num_seeds = 1  # >1: train that many seeds at once in one compiled program
+    c.train.seed_batching = "vmap"  # vmap (seeds batched into every kernel) | map (in turn)
     c.train.progress = True
 
     c.parallel = ml_collections.ConfigDict()

@@ -5,6 +5,13 @@ accelerator busy where one small model cannot, and compiles once instead of five
 keeps its own initialisation, data order and dropout stream, so seed ``k`` of a vmapped run computes
 what a separate run with ``seed=k`` computes (up to float reassociation in batched kernels).
 
+Two ways to run the seed axis (``train.seed_batching``): ``'vmap'`` batches the seeds into every
+kernel (a convolution whose weights differ per seed becomes a grouped convolution), which is how an
+accelerator fills up; ``'map'`` runs the seeds one after the other inside the same compiled program
+(``jax.lax.map``), which keeps plain convolutions: on a CPU, whose grouped convolutions are slow,
+that matches sequential runs' throughput while still compiling once. ``python -m sfs_jax.benchmark
+--what seeds`` compares both with sequential runs.
+
 ``SeedEngine`` has the interface of ``parallel.Engine`` with a leading seed axis on the state, the
 batch, the step's keys, the metrics, the confusion matrices and the predictions.
 """
@@ -24,6 +31,7 @@ from sfs_jax import step as step_lib
 from sfs_jax.metrics import confusion_matrix
 
 PyTree = Any
+SEED_BATCHING = ("vmap", "map")
 
 
 def stack_trees(trees: Sequence[PyTree]) -> PyTree:
@@ -66,8 +74,30 @@ def init_states(rngs: jax.Array, model: Any, tx: Any, image_shape: Sequence[int]
     return stack_trees([step_lib.create_train_state(k, model, tx, image_shape) for k in rngs])
 
 
+def over_seeds(fn: Callable[..., Any], batching: str, in_axes: tuple = (0, 0, 0)
+               ) -> Callable[..., Any]:
+    """``fn`` applied per seed along the leading axis of the arguments whose ``in_axes`` is 0."""
+    if batching not in SEED_BATCHING:
+        raise ValueError(f"config key 'train.seed_batching' must be one of {SEED_BATCHING}, "
+                         f"got '{batching}'")
+    if batching == "vmap":
+        return jax.vmap(fn, in_axes=in_axes)
+
+    def mapped(*args):
+        per_seed = tuple(a for a, ax in zip(args, in_axes, strict=True) if ax == 0)
+
+        def one(xs):
+            it = iter(xs)
+            return fn(*(next(it) if ax == 0 else a for a, ax in zip(args, in_axes, strict=True)))
+
+        return jax.lax.map(one, per_seed)
+
+    return mapped
+
+
 def create_seed_engine(num_seeds: int, *, model: Any, tx: Any, train_config: Any,
-                       num_classes: int, grad_accum: int = 1) -> SeedEngine:
+                       num_classes: int, grad_accum: int = 1,
+                       batching: str = "vmap") -> SeedEngine:
     if getattr(model, "axis_name", None) is not None:
         raise ValueError("train.num_seeds > 1 needs parallel.mode='jit' (no BatchNorm axis_name)")
     step = functools.partial(step_lib.train_step, model=model, tx=tx, train_config=train_config,
@@ -80,6 +110,7 @@ def create_seed_engine(num_seeds: int, *, model: Any, tx: Any, train_config: Any
 
     return SeedEngine(
         num_seeds=num_seeds,
-        train_step=jax.jit(jax.vmap(step), donate_argnums=(0,)),
-        eval_step=jax.jit(jax.vmap(evaluate, in_axes=(0, None))),
+        train_step=jax.jit(over_seeds(step, batching), donate_argnums=(0,)),
+        eval_step=jax.jit(over_seeds(evaluate, batching, in_axes=(0, None))),
+        mode=batching,
     )

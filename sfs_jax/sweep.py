@@ -615,12 +615,25 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     return p.parse_args(list(argv))
 
 
+def use_compilation_cache(sweep_dir: Path) -> str:
+    """Turn on JAX's persistent compilation cache (``JAX_COMPILATION_CACHE_DIR`` if set, else
+    ``SWEEP_DIR/.jax_cache``): the seeds of a row compile to the same programs, so every run after
+    the first of its shape loads them instead of compiling. Subprocess runs inherit it."""
+    import jax
+
+    cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(sweep_dir / ".jax_cache"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    return cache
+
+
 def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
         sweep = load_sweep(args.sweep_file)
         sweep_dir = (Path(args.workdir) if args.workdir
                      else Path("workdirs") / "sweeps" / safe_name(sweep.name))
+        if not (args.dry_run or args.aggregate_only):
+            use_compilation_cache(sweep_dir)
         if args.aggregate_only:
             from sfs_jax import aggregate as aggregate_lib
 

@@ -98,7 +98,8 @@ def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None 
     else:
         engine = seeds_lib.create_seed_engine(len(seeds), model=model, tx=tx,
                                               train_config=config.train, num_classes=num_classes,
-                                              grad_accum=int(config.parallel.grad_accum))
+                                              grad_accum=int(config.parallel.grad_accum),
+                                              batching=config.train.seed_batching)
         state = seeds_lib.stack_trees(states)
     return Run(config=config, model=model, tx=tx, engine=engine, state=engine.put_state(state),
                class_table=table)

@@ -79,3 +79,18 @@ def test_interleaved_rounds_rotate_order():
     times = benchmark.time_interleaved(cands, runs=2, warmup=1)
     assert calls == list("abc" "bca" "cab")
     assert {k: len(v) for k, v in times.items()} == {"a": 2, "b": 2, "c": 2}
+
+
+def test_seeds_benchmark_reports_vmapped_against_sequential(capsys):
+    assert benchmark.main(["--what", "seeds", "--seeds", "2", "--runs", "1", "--warmup", "1",
+                           "--config.model.name=tiny_bench", "--config.model.dcrm.hidden=(4,)",
+                           "--config.data.crop=(16,16)", "--config.data.batch_size=2",
+                           "--config.data.synthetic_size=(16,16)"]) == 0
+    out = last_json(capsys)
+    assert (out["what"], out["seeds"], out["batch"]) == ("seeds", 2, 2)
+    for batching in ("vmap", "map"):
+        assert out[f"{batching}_speedup"] == pytest.approx(out["sequential_ms_per_step"]
+                                                           / out[f"{batching}_ms_per_step"])
+        assert out[f"{batching}_images_per_s"] == pytest.approx(
+            4e3 / out[f"{batching}_ms_per_step"])
+    assert out["latency_ms"] == out[f"{out['best_batching']}_ms_per_step"]

@@ -1,0 +1,119 @@
+"""Where DCRM's time goes: ``python -m sfs_jax.bench_dcrm [--height 640 --width 1280]``.
+
+At the paper's placement DCRM runs on full-resolution scores, and its cost there decides whether
+the ≤ 3 % overhead target is reachable at all. This times each part of the module on random
+scores (the generator's 3×3 conv, PUDF's pool + upsample, the 1×1 conv to C² channels and the
+per-pixel mat-vec, the whole module) and two ways of applying the filter without materialising
+the C² tensor ``W`` (block-wise for nearest upsampling; an outer product), so the conclusion in
+``docs/BENCHMARKS.md`` can be re-checked on any machine. Prints a table, then one JSON object
+(milliseconds, medians of ``--runs``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from sfs_jax.metrics import time_fn
+from sfs_jax.models import dcrm
+
+
+def _conv3x3(z: jax.Array, kernel: jax.Array) -> jax.Array:
+    return jax.lax.conv_general_dilated(z, kernel, (1, 1), "SAME",
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def blockwise_nearest(h: jax.Array, pooled: jax.Array, kernel: jax.Array, pool: int) -> jax.Array:
+    """``T = Σ_k h_k · (A_k P)`` when ``P`` is constant on pool×pool blocks (nearest upsampling,
+    H and W multiples of ``pool``): the C×C products happen on the pooled grid, so ``W`` is never
+    formed. ``kernel`` is the 1×1 conv's K×C² matrix."""
+    b, hh, ww, k = h.shape
+    c = pooled.shape[-1]
+    q = jnp.einsum("kij,bxyj->bxyki", kernel.reshape(k, c, c), pooled)
+    blocks = h.reshape(b, hh // pool, pool, ww // pool, pool, k)
+    return jnp.einsum("bxsytk,bxyki->bxsyti", blocks, q).reshape(b, hh, ww, c)
+
+
+def outer_product(h: jax.Array, p: jax.Array, kernel: jax.Array) -> jax.Array:
+    """``T = (h ⊗ P) · A'``: one matmul over K·C channels instead of forming ``W``."""
+    k, c = h.shape[-1], p.shape[-1]
+    u = (h[..., :, None] * p[..., None, :]).reshape(*h.shape[:-1], k * c)
+    a = kernel.reshape(k, c, c).transpose(0, 2, 1).reshape(k * c, c)
+    return jnp.einsum("...n,nc->...c", u, a)
+
+
+def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
+          ) -> dict[str, tuple[Callable[..., Any], tuple]]:
+    """Name → (jitted function, arguments) for every timed part."""
+    c, k = num_classes, hidden
+    keys = jax.random.split(jax.random.key(0), 5)
+    z = jax.random.normal(keys[0], (1, height, width, c))
+    h = jax.random.normal(keys[1], (1, height, width, k))
+    kernel = 0.01 * jax.random.normal(keys[2], (k, c * c))
+    conv = 0.1 * jax.random.normal(keys[3], (3, 3, c, k))
+    p = dcrm.pudf_pool(z, pool)
+    module = dcrm.DCRM(c, hidden=(k,), pool=pool)
+    variables = module.init(keys[4], z)
+    # Non-zero last layer: at init the filter is zero and XLA could fold the work away.
+    variables = jax.tree_util.tree_map(lambda x: x + 0.01, variables)
+    pooled = jax.lax.reduce_window(z, -jnp.inf, jax.lax.max, (1, pool, pool, 1),
+                                   (1, pool, pool, 1), "VALID")
+    out = {
+        "max-pool only": (lambda z: jax.lax.reduce_window(
+            z, -jnp.inf, jax.lax.max, (1, pool, pool, 1), (1, pool, pool, 1), "VALID"), (z,)),
+        "PUDF pool + bilinear upsample": (lambda z: dcrm.pudf_pool(z, pool), (z,)),
+        "PUDF pool + nearest upsample": (lambda z: dcrm.pudf_pool(z, pool, "nearest"), (z,)),
+        f"generator 3x3 conv {c}->{k}": (_conv3x3, (z, conv)),
+        f"1x1 conv {k}->{c * c}, W materialised": (
+            lambda h, a: jnp.einsum("...k,kn->...n", h, a), (h, kernel)),
+        "1x1 conv + per-pixel mat-vec (DCRM's way)": (
+            lambda h, p, a: dcrm.dynamic_filter(jnp.einsum("...k,kn->...n", h, a), p),
+            (h, p, kernel)),
+        "whole DCRM module (eval)": (lambda v, z: module.apply(v, z), (variables, z)),
+        "alternative: outer product h x P, matmul": (outer_product, (h, p, kernel)),
+    }
+    if height % pool == 0 and width % pool == 0:
+        out["alternative: block-wise, no W (nearest)"] = (
+            lambda h, q, a: blockwise_nearest(h, q, a, pool), (h, pooled, kernel))
+    return {name: (jax.jit(fn), args) for name, (fn, args) in out.items()}
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m sfs_jax.bench_dcrm",
+                                description=__doc__.split("\n")[0])
+    p.add_argument("--height", type=int, default=640)
+    p.add_argument("--width", type=int, default=1280)
+    p.add_argument("--num-classes", type=int, default=11)
+    p.add_argument("--hidden", type=int, default=32, help="generator width")
+    p.add_argument("--pool", type=int, default=20)
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--warmup", type=int, default=1)
+    args = p.parse_args(list(argv))
+    if min(args.height, args.width, args.num_classes, args.hidden, args.pool, args.runs) < 1:
+        p.error("sizes, --pool and --runs must be >= 1")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    result: dict[str, Any] = {"height": args.height, "width": args.width,
+                              "num_classes": args.num_classes, "hidden": args.hidden,
+                              "pool": args.pool, "runs": args.runs,
+                              "device": jax.devices()[0].platform, "ms": {}}
+    for name, (fn, fn_args) in parts(args.height, args.width, args.num_classes, args.hidden,
+                                     args.pool).items():
+        ms = 1e3 * time_fn(fn, *fn_args, warmup=args.warmup, runs=args.runs)["median"]
+        result["ms"][name] = ms
+        print(f"{name:45s} {ms:9.1f} ms", flush=True)
+    print(json.dumps(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""The DCRM component benchmark: its filter alternatives compute DCRM's T; the CLI prints JSON."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+
+from sfs_jax import bench_dcrm
+from sfs_jax.models import dcrm
+
+
+def _reference_t(h, p, kernel):
+    """NumPy: W = h @ A per pixel, reshaped C×C, then T_i = Σ_j W_ij P_j."""
+    c = p.shape[-1]
+    w = (np.asarray(h) @ np.asarray(kernel)).reshape(*h.shape[:-1], c, c)
+    return np.einsum("...ij,...j->...i", w, np.asarray(p))
+
+
+def test_filter_alternatives_equal_the_materialised_filter():
+    pool, c, k = 4, 5, 3
+    keys = jax.random.split(jax.random.key(0), 3)
+    z = jax.random.normal(keys[0], (2, 8, 12, c))
+    h = jax.random.normal(keys[1], (2, 8, 12, k))
+    kernel = jax.random.normal(keys[2], (k, c * c))
+    p_near = dcrm.pudf_pool(z, pool, "nearest")
+    pooled = np.asarray(z).reshape(2, 2, pool, 3, pool, c).max(axis=(2, 4))
+    np.testing.assert_allclose(bench_dcrm.blockwise_nearest(h, pooled, kernel, pool),
+                               _reference_t(h, p_near, kernel), rtol=1e-5, atol=1e-5)
+    p = dcrm.pudf_pool(z, pool)
+    np.testing.assert_allclose(bench_dcrm.outer_product(h, p, kernel),
+                               _reference_t(h, p, kernel), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(dcrm.dynamic_filter(np.asarray(h) @ np.asarray(kernel), p),
+                               _reference_t(h, p, kernel), rtol=1e-5, atol=1e-5)
+
+
+def test_cli_times_every_part(capsys):
+    assert bench_dcrm.main(["--height", "16", "--width", "24", "--hidden", "4", "--pool", "4",
+                            "--runs", "1"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["height"] == 16 and len(out["ms"]) == 9
+    assert all(v > 0 for v in out["ms"].values())
