@@ -1,7 +1,8 @@
 """Evaluation: full-resolution, single-scale confusion matrix accumulated on the device → IoU, mIoU.
 
 ``python -m sfs_jax.evaluate --workdir DIR [--split val|test] [--checkpoint best|last|STEP]`` writes
-``eval.json`` (or ``eval_<split>.json`` with ``--out``) in the workdir.
+``eval.json`` in the workdir for the run's own evaluation split (``eval.split``, which the sweeps
+read), ``eval_<split>.json`` for any other split, or ``--out``.
 """
 
 from __future__ import annotations
@@ -80,7 +81,8 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--split", default="val")
     p.add_argument("--checkpoint", default="best", help="best | last | STEP")
     p.add_argument("--num-images", type=int, default=0, help="0 = the whole split")
-    p.add_argument("--out", default="", help="output JSON (default: WORKDIR/eval.json)")
+    p.add_argument("--out", default="", help="output JSON (default: WORKDIR/eval.json for the "
+                   "run's own eval split, WORKDIR/eval_<split>.json for another split)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. data.root=/path (repeatable)")
     return p.parse_args(argv)
@@ -89,14 +91,23 @@ def _parse(argv: list[str]) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = _parse(sys.argv[1:] if argv is None else argv)
     from sfs_jax import train  # the trainer knows how to rebuild a run from its workdir
+    from sfs_jax.checkpoint import CheckpointError
 
     workdir = Path(args.workdir)
-    run = train.load_run(workdir, checkpoint=args.checkpoint, overrides=args.set)
-    summary, _ = evaluate_split(run.engine, run.state, run.config, args.split, run.class_names,
-                                num_images=args.num_images, progress=True)
+    try:
+        run = train.load_run(workdir, checkpoint=args.checkpoint, overrides=args.set)
+        summary, _ = evaluate_split(run.engine, run.state, run.config, args.split,
+                                    run.class_names, num_images=args.num_images, progress=True)
+    except (FileNotFoundError, KeyError, ValueError, CheckpointError) as e:
+        print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
+        return 2
     summary["checkpoint"] = args.checkpoint
     summary["step"] = int(jax.device_get(run.engine.get_state(run.state).step))
-    out = Path(args.out) if args.out else workdir / "eval.json"
+    # eval.json is the run's result on its own split (sweeps read it); other splits get their own
+    # file so that evaluating on test never overwrites it.
+    own = args.split == run.config.eval.split
+    out = Path(args.out) if args.out else workdir / (
+        "eval.json" if own else f"eval_{args.split}.json")
     if jax.process_index() == 0:
         files.write_json_atomic(out, summary)
     print(f"mIoU {100 * summary['miou']:.2f}% on {summary['num_images']} {args.split} images "

@@ -12,6 +12,7 @@ per-class IoU).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import sys
 import time
@@ -75,11 +76,14 @@ def _init_state(config: ml_collections.ConfigDict, model: Any, tx: Any, seed: in
     return state
 
 
-def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None = None) -> Run:
+def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None = None,
+              abstract: bool = False) -> Run:
     """Model, optimiser, compiled steps and a freshly initialised (possibly pretrained) state.
 
     With several ``seeds`` the state is stacked over them and the engine is a vmapped
-    ``seeds.SeedEngine``; otherwise a ``parallel.Engine`` for ``parallel.mode``.
+    ``seeds.SeedEngine``; otherwise a ``parallel.Engine`` for ``parallel.mode``. ``abstract=True``
+    gives the state as ``jax.ShapeDtypeStruct``s (placed like ``engine.put_state`` would place a
+    single copy) without compiling the initialisation: the target for restoring a checkpoint.
     """
     config_lib.check_keys(config)
     table = data_lib.class_table(config.data)
@@ -89,7 +93,12 @@ def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None 
                                       dtype=compute_dtype(config.train))
     tx = optim.make_optimizer(config.train)
     seeds = [config.seed] if seeds is None else list(seeds)
-    states = [_init_state(config, model, tx, s) for s in seeds]
+    if abstract:
+        config = config_lib.apply_overrides(config, {"model.pretrained": ""})
+        states = [jax.eval_shape(functools.partial(_init_state, config, model, tx, s))
+                  for s in seeds]
+    else:
+        states = [_init_state(config, model, tx, s) for s in seeds]
     optim.make_optimizer(config.train, states[0].params)  # checks head_lr_mult against the tree
     if len(seeds) == 1:
         engine: Any = parallel.create_engine(config.parallel, model=model, tx=tx,
@@ -101,8 +110,13 @@ def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None 
                                               grad_accum=int(config.parallel.grad_accum),
                                               batching=config.train.seed_batching)
         state = seeds_lib.stack_trees(states)
-    return Run(config=config, model=model, tx=tx, engine=engine, state=engine.put_state(state),
-               class_table=table)
+    if abstract:
+        sharding = getattr(engine, "replicated", None)
+        state = jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), state)
+    else:
+        state = engine.put_state(state)
+    return Run(config=config, model=model, tx=tx, engine=engine, state=state, class_table=table)
 
 
 def _check_resume_config(workdir: Path, config: ml_collections.ConfigDict) -> None:
@@ -335,12 +349,12 @@ def load_run(workdir: str | Path, *, checkpoint: str = "best",
     if not path.is_file():
         raise FileNotFoundError(f"{path} not found: is {workdir} a training workdir?")
     config = config_lib.apply_overrides(config_lib.from_json(path.read_text()), list(overrides))
-    # The checkpoint holds every weight: no need for (or dependence on) the pretrained file.
-    r = build_run(config_lib.apply_overrides(config, {"model.pretrained": ""}))
+    # The checkpoint holds every weight: no need for (or dependence on) the pretrained file, and
+    # the restore target needs only shapes (no compiled initialisation).
+    r = build_run(config, abstract=True)
     r.config = config
     which: Any = int(checkpoint) if str(checkpoint).isdigit() else checkpoint
-    state, _, _ = checkpoint_lib.Checkpointer(workdir / "checkpoints").restore(
-        which, r.engine.get_state(r.state))
+    state, _, _ = checkpoint_lib.Checkpointer(workdir / "checkpoints").restore(which, r.state)
     r.state = r.engine.put_state(state)
     return r
 

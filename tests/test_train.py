@@ -187,6 +187,19 @@ def test_cli_writes_every_artefact(tmp_path):
         assert (workdir / "plots" / name).stat().st_size > 1000
     assert any((workdir / "tb").glob("events.out.tfevents.*"))
 
+    # The evaluation command on the same checkpoint and images reproduces eval.json; another
+    # split gets its own file and leaves eval.json alone; a missing workdir is one clear error.
+    from sfs_jax import evaluate
+
+    base = ["--workdir", str(workdir), "--checkpoint", "last", "--num-images", "2"]
+    assert evaluate.main([*base, "--out", str(tmp_path / "again.json")]) == 0
+    again = json.loads((tmp_path / "again.json").read_text())
+    assert again["miou"] == pytest.approx(result["miou"], abs=1e-6) and again["step"] == 4
+    assert evaluate.main([*base, "--split", "test"]) == 0
+    assert json.loads((workdir / "eval_test.json").read_text())["split"] == "test"
+    assert json.loads((workdir / "eval.json").read_text()) == result
+    assert evaluate.main(["--workdir", str(tmp_path / "nowhere")]) == 2
+
 
 def test_cli_rejects_unknown_key(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "sfs_jax.train", "--config.train.stepz=3",
