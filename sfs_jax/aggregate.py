@@ -12,6 +12,9 @@ next to ``sweep.json``:
 
 Without ``sweep.json`` (a folder of workdirs), runs are found by their ``eval.json`` and grouped by
 ``--group-by``, or by every config key that differs between them except the seed.
+
+``--split test`` tabulates each run's ``eval_test.json`` instead (what ``python -m sfs_jax.evaluate
+--split test`` or ``sweep --eval-split test`` writes) into ``summary_test.{md,csv,png}``.
 """
 
 from __future__ import annotations
@@ -98,9 +101,16 @@ def _read_json(path: Path) -> Any | None:
         raise ValueError(f"{path} is not valid JSON: {e}") from None
 
 
-def _result(sweep_dir: Path, name: str, entry: Mapping[str, Any]) -> RunResult:
+def result_file(split: str | None) -> str:
+    """The per-run result a summary reads: ``eval.json`` (the run's own split) or
+    ``eval_<split>.json``."""
+    return "eval.json" if split is None else f"eval_{split}.json"
+
+
+def _result(sweep_dir: Path, name: str, entry: Mapping[str, Any], split: str | None = None
+            ) -> RunResult:
     workdir = sweep_dir / name
-    evaluation = _read_json(workdir / "eval.json")
+    evaluation = _read_json(workdir / result_file(split))
     config = _read_json(workdir / "config.json")
     config = flatten(config) if config is not None else dict(entry.get("overrides") or {})
     error = entry.get("error")
@@ -114,21 +124,23 @@ def _result(sweep_dir: Path, name: str, entry: Mapping[str, Any]) -> RunResult:
                      config=config, eval=evaluation, error=error if evaluation is None else None)
 
 
-def load_results(sweep_dir: str | Path) -> tuple[list[RunResult], dict[str, Any]]:
-    """The runs of ``sweep_dir`` (``sweep.json``, else every ``**/eval.json``) and its metadata."""
+def load_results(sweep_dir: str | Path, split: str | None = None
+                 ) -> tuple[list[RunResult], dict[str, Any]]:
+    """The runs of ``sweep_dir`` (``sweep.json``, else every ``**/eval.json``) and its metadata;
+    with ``split``, their ``eval_<split>.json`` results."""
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
         raise FileNotFoundError(f"sweep folder not found: {sweep_dir}")
     meta = _read_json(sweep_dir / "sweep.json")
     if meta is not None:
-        runs = [_result(sweep_dir, r["name"], r) for r in meta.get("runs", [])]
+        runs = [_result(sweep_dir, r["name"], r, split) for r in meta.get("runs", [])]
         return runs, meta
     runs = []
-    for path in sorted(sweep_dir.rglob("eval.json")):
+    for path in sorted(sweep_dir.rglob(result_file(split))):
         name = path.parent.relative_to(sweep_dir).as_posix()
         parent = Path(name).parent.as_posix()
         group = parent if _SEED_DIR.fullmatch(Path(name).name) and parent != "." else name
-        runs.append(_result(sweep_dir, name, {"group": group}))
+        runs.append(_result(sweep_dir, name, {"group": group}, split))
     return runs, {"name": sweep_dir.name, "group_by": None, "display": {}, "seed_key": "seed"}
 
 
@@ -357,19 +369,23 @@ def plot_summary(summary: Summary, path: str | Path) -> Path | None:
     return path
 
 
-def aggregate(sweep_dir: str | Path, group_by: Sequence[str] | None = None) -> Summary:
-    """Summarise ``sweep_dir`` and write ``summary.md``, ``summary.csv`` and ``summary.png``."""
+def aggregate(sweep_dir: str | Path, group_by: Sequence[str] | None = None,
+              split: str | None = None) -> Summary:
+    """Summarise ``sweep_dir`` and write ``summary.md``, ``summary.csv`` and ``summary.png``
+    (``summary_<split>.*`` from the runs' ``eval_<split>.json`` with ``split``)."""
     sweep_dir = Path(sweep_dir)
-    results, meta = load_results(sweep_dir)
+    results, meta = load_results(sweep_dir, split)
     if group_by is None:
         group_by = meta.get("group_by")
         if group_by is None and not (sweep_dir / "sweep.json").is_file():
             group_by = auto_group_by(results, meta.get("seed_key", "seed"))
+    name = meta.get("name") or sweep_dir.name
     summary = summarise(results, group_by, meta.get("display") or {},
-                        name=meta.get("name") or sweep_dir.name)
-    files.write_text_atomic(sweep_dir / "summary.md", to_markdown(summary))
-    files.write_text_atomic(sweep_dir / "summary.csv", to_csv(summary))
-    plot_summary(summary, sweep_dir / "summary.png")
+                        name=name if split is None else f"{name} ({split})")
+    stem = "summary" if split is None else f"summary_{split}"
+    files.write_text_atomic(sweep_dir / f"{stem}.md", to_markdown(summary))
+    files.write_text_atomic(sweep_dir / f"{stem}.csv", to_csv(summary))
+    plot_summary(summary, sweep_dir / f"{stem}.png")
     return summary
 
 
@@ -378,10 +394,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 description=__doc__.split("\n")[0])
     p.add_argument("sweep_dir")
     p.add_argument("--group-by", help="comma-separated config keys (default: the sweep's)")
+    p.add_argument("--split", help="tabulate the runs' eval_<split>.json (default: eval.json)")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     group_by = [k for k in args.group_by.split(",") if k] if args.group_by else None
     try:
-        summary = aggregate(args.sweep_dir, group_by)
+        summary = aggregate(args.sweep_dir, group_by, args.split)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

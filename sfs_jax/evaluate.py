@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -88,28 +89,45 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def result_name(split: str, own_split: str) -> str:
+    """``eval.json`` for the run's own evaluation split (sweeps read it), ``eval_<split>.json``
+    for another, so that evaluating on test never overwrites the run's result."""
+    return "eval.json" if split == own_split else f"eval_{split}.json"
+
+
+def evaluate_workdir(workdir: str | Path, *, split: str = "val", checkpoint: str = "best",
+                     num_images: int = 0, overrides: Sequence[str] = (),
+                     out: str | Path | None = None, progress: bool = True
+                     ) -> tuple[dict[str, Any], Path]:
+    """Evaluate a training workdir's checkpoint on ``split`` and write the summary JSON.
+
+    Returns the summary and the path written (``out``, else :func:`result_name` in the workdir).
+    """
+    from sfs_jax import train  # the trainer knows how to rebuild a run from its workdir
+
+    workdir = Path(workdir)
+    run = train.load_run(workdir, checkpoint=checkpoint, overrides=overrides)
+    summary, _ = evaluate_split(run.engine, run.state, run.config, split, run.class_names,
+                                num_images=num_images, progress=progress)
+    summary["checkpoint"] = checkpoint
+    summary["step"] = int(jax.device_get(run.engine.get_state(run.state).step))
+    path = Path(out) if out else workdir / result_name(split, run.config.eval.split)
+    if jax.process_index() == 0:
+        files.write_json_atomic(path, summary)
+    return summary, path
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parse(sys.argv[1:] if argv is None else argv)
-    from sfs_jax import train  # the trainer knows how to rebuild a run from its workdir
     from sfs_jax.checkpoint import CheckpointError
 
-    workdir = Path(args.workdir)
     try:
-        run = train.load_run(workdir, checkpoint=args.checkpoint, overrides=args.set)
-        summary, _ = evaluate_split(run.engine, run.state, run.config, args.split,
-                                    run.class_names, num_images=args.num_images, progress=True)
+        summary, out = evaluate_workdir(args.workdir, split=args.split,
+                                        checkpoint=args.checkpoint, num_images=args.num_images,
+                                        overrides=args.set, out=args.out or None)
     except (FileNotFoundError, KeyError, ValueError, CheckpointError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
         return 2
-    summary["checkpoint"] = args.checkpoint
-    summary["step"] = int(jax.device_get(run.engine.get_state(run.state).step))
-    # eval.json is the run's result on its own split (sweeps read it); other splits get their own
-    # file so that evaluating on test never overwrites it.
-    own = args.split == run.config.eval.split
-    out = Path(args.out) if args.out else workdir / (
-        "eval.json" if own else f"eval_{args.split}.json")
-    if jax.process_index() == 0:
-        files.write_json_atomic(out, summary)
     print(f"mIoU {100 * summary['miou']:.2f}% on {summary['num_images']} {args.split} images "
           f"(checkpoint {args.checkpoint}, step {summary['step']}) → {out}")
     return 0

@@ -462,24 +462,28 @@ class SweepResult:
     states: dict[str, str]  # name → done | failed | skipped-by-filter ...
     ran: list[str]
     failed: list[str]
+    eval_failed: list[str] = dataclasses.field(default_factory=list)  # "name: split"
 
     @property
     def ok(self) -> bool:
-        return not self.failed
+        return not (self.failed or self.eval_failed)
 
 
 def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
               set_overrides: Mapping[str, Any] | Iterable[str] = (),
               only: str | None = None, run_fn: RunFn | None = None, use_subprocess: bool = False,
               base: str | Path | None = None, dry_run: bool = False, progress: bool = True,
-              aggregate: bool = True, check_values: bool | None = None) -> SweepResult:
+              aggregate: bool = True, check_values: bool | None = None,
+              eval_splits: Sequence[str] = ()) -> SweepResult:
     """Validate every run, then train the unfinished ones in order (see the module docstring).
 
     ``run_fn(config, workdir)`` trains one run (default :func:`sfs_jax.train.run`); it must leave
     ``eval.json`` in ``workdir``. ``KeyboardInterrupt`` / ``SystemExit`` stop the sweep (the run is
     left resumable); any other exception marks that run failed and the sweep continues.
     ``check_values`` runs :func:`preflight` on every config first (default: when training for real,
-    i.e. without an injected ``run_fn``).
+    i.e. without an injected ``run_fn``). Each of ``eval_splits`` (e.g. ``["test"]``) evaluates
+    every finished run's best-on-validation checkpoint on that split into ``eval_<split>.json``
+    (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``.
     """
     sweep_dir = Path(sweep_dir)
     if not isinstance(set_overrides, Mapping):
@@ -555,15 +559,46 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
             bar.update(1)
     finally:
         bar.close()
+    eval_failed = []
+    for split in eval_splits:
+        eval_failed += [f"{name}: {split}" for name in evaluate_runs(
+            sweep_dir, [r for r in selected if states[r.name] == "done"], split,
+            progress=progress)]
     if aggregate:
         from sfs_jax import aggregate as aggregate_lib
 
+        for split in (None, *eval_splits):
+            try:
+                aggregate_lib.aggregate(sweep_dir, split=split)
+            except Exception as e:  # noqa: BLE001 - the runs are safe; only the summary is missing
+                print(f"warning: aggregation of {sweep_dir} ({split or 'eval.json'}) failed: "
+                      f"{type(e).__name__}: {e}", file=sys.stderr)
+    return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed)
+
+
+def evaluate_runs(sweep_dir: Path, runs: Sequence[RunSpec], split: str, *,
+                  progress: bool = True) -> list[str]:
+    """``eval_<split>.json`` (best checkpoint by validation mIoU) for every run lacking it; returns
+    the names of the runs whose evaluation failed (each reported, none stops the others)."""
+    from tqdm import tqdm
+
+    from sfs_jax import evaluate
+
+    failed = []
+    todo = [r for r in runs if not (sweep_dir / r.name / f"eval_{split}.json").is_file()]
+    for run in tqdm(todo, desc=f"evaluate {split}", unit="run", disable=not progress or not todo,
+                    dynamic_ncols=True):
+        workdir = sweep_dir / run.name
         try:
-            aggregate_lib.aggregate(sweep_dir)
-        except Exception as e:  # noqa: BLE001 - the runs are safe; only the summary is missing
-            print(f"warning: aggregation of {sweep_dir} failed: {type(e).__name__}: {e}",
+            evaluate.evaluate_workdir(workdir, split=split, checkpoint="best",
+                                      out=workdir / f"eval_{split}.json", progress=False)
+        except Exception as e:  # noqa: BLE001 - one failed evaluation must not stop the others
+            print(f"evaluation of {run.name} on '{split}' failed: {type(e).__name__}: {e}",
                   file=sys.stderr)
-    return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed)
+            failed.append(run.name)
+        finally:
+            _release_memory()
+    return failed
 
 
 def preflight(config: ml_collections.ConfigDict) -> None:
@@ -612,6 +647,9 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--subprocess", action="store_true",
                    help="train each run in a fresh `python -m sfs_jax.train` process")
     p.add_argument("--no-progress", action="store_true", help="no progress bar over the runs")
+    p.add_argument("--eval-split", dest="eval_splits", action="append", default=[],
+                   metavar="SPLIT", help="also evaluate every finished run's best checkpoint on "
+                   "SPLIT (e.g. test) into eval_SPLIT.json and summary_SPLIT.* (repeatable)")
     return p.parse_args(list(argv))
 
 
@@ -637,12 +675,14 @@ def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
         if args.aggregate_only:
             from sfs_jax import aggregate as aggregate_lib
 
-            aggregate_lib.aggregate(sweep_dir)
-            print(f"wrote {sweep_dir / 'summary.md'}")
+            for split in (None, *args.eval_splits):
+                aggregate_lib.aggregate(sweep_dir, split=split)
+                print(f"wrote {sweep_dir / (f'summary_{split}.md' if split else 'summary.md')}")
             return 0
         result = run_sweep(sweep, sweep_dir, set_overrides=args.set, only=args.only,
                            run_fn=run_fn, use_subprocess=args.subprocess, base=args.base,
-                           dry_run=args.dry_run, progress=not args.no_progress)
+                           dry_run=args.dry_run, progress=not args.no_progress,
+                           eval_splits=args.eval_splits)
     except (SweepError, FileNotFoundError, KeyError, ValueError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
         return 2
@@ -658,7 +698,9 @@ def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
           f"this time; summary in {sweep_dir / 'summary.md'}")
     for name in result.failed:
         print(f"  failed: {name} (see {sweep_dir / name / 'error.json'})", file=sys.stderr)
-    return 1 if result.failed else 0
+    for item in result.eval_failed:
+        print(f"  evaluation failed: {item}", file=sys.stderr)
+    return 0 if result.ok else 1
 
 
 if __name__ == "__main__":

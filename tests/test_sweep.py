@@ -263,3 +263,36 @@ def test_subprocess_failure_is_recorded_with_the_log_tail(tmp_path):
     err = json.loads((tmp_path / "model.name=no_such_net" / "error.json").read_text())
     assert "exited with status 1" in err["error"] and "no_such_net" in err["error"]
     assert (tmp_path / "model.name=no_such_net" / "sweep_config.py").is_file()
+
+
+def test_eval_split_evaluates_each_finished_run_once(tmp_path, monkeypatch):
+    from sfs_jax import evaluate
+
+    calls, broken = [], {"model.name=swiftnet,dcrm.enabled=True/seed=1"}
+
+    def fake_evaluate(workdir, *, split, checkpoint, out, progress):
+        name = Path(workdir).relative_to(tmp_path).as_posix()
+        calls.append((name, split, checkpoint))
+        if name in broken:
+            raise ValueError("no test split here")
+        Path(out).write_text(json.dumps({"miou": 0.25, "iou": {"a": 0.25, "b": None},
+                                         "num_images": 2, "split": split}))
+        return {}, Path(out)
+
+    monkeypatch.setattr(evaluate, "evaluate_workdir", fake_evaluate)
+    result = sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=FakeRun(), progress=False,
+                                 eval_splits=["test"])
+    assert len(calls) == 8 and {c[1:] for c in calls} == {("test", "best")}
+    assert not result.ok and result.failed == []
+    assert result.eval_failed == ["model.name=swiftnet,dcrm.enabled=True/seed=1: test"]
+    test_summary = (tmp_path / "summary_test.md").read_text()
+    assert "25.00" in test_summary and (tmp_path / "summary_test.csv").is_file()
+    assert "25.00" not in (tmp_path / "summary.md").read_text()  # eval.json's table untouched
+    # Again: no run retrains, and only the run without eval_test.json is evaluated.
+    calls.clear()
+    broken.clear()
+    again = FakeRun()
+    assert sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=again, progress=False,
+                               eval_splits=["test"]).ok
+    assert again.calls == [] and [c[0] for c in calls] == [
+        "model.name=swiftnet,dcrm.enabled=True/seed=1"]
