@@ -94,6 +94,11 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
+def get_config() -> ml_collections.ConfigDict:
+    """This module is also a config file (the command line's default ``--config``)."""
+    return base_config()
+
+
 def call_python_file(path: str | Path, function: str, kind: str) -> Any:
     """Import the Python file ``path`` (a config or sweep file) and return ``function()``'s value;
     a missing file or function is an error naming the file."""
@@ -147,19 +152,24 @@ def parse_value(text: str) -> Any:
         return text
 
 
+def parse_overrides(items: Iterable[str]) -> dict[str, Any]:
+    """``['train.lr=0.1', …]`` → ``{'train.lr': 0.1, …}`` (values by :func:`parse_value`)."""
+    pairs = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"override '{item}' is not of the form key=value")
+        key, value = item.split("=", 1)
+        pairs[key.strip()] = parse_value(value)
+    return pairs
+
+
 def apply_overrides(config: ml_collections.ConfigDict,
                     overrides: Mapping[str, Any] | Iterable[str]) -> ml_collections.ConfigDict:
     """Return a copy of ``config`` with dotted-key overrides set (``{'train.lr': 0.1}`` or
     ``['train.lr=0.1']``); an unknown key raises ``KeyError`` naming it."""
     config = ml_collections.ConfigDict(config.to_dict())
     if not isinstance(overrides, Mapping):
-        pairs = {}
-        for item in overrides:
-            if "=" not in item:
-                raise ValueError(f"override '{item}' is not of the form key=value")
-            key, value = item.split("=", 1)
-            pairs[key.strip()] = parse_value(value)
-        overrides = pairs
+        overrides = parse_overrides(overrides)
     for key, value in overrides.items():
         node = config
         parts = key.split(".")
@@ -185,7 +195,11 @@ def to_json(config: ml_collections.ConfigDict) -> str:
 
 def from_json(text: str) -> ml_collections.ConfigDict:
     """Rebuild a config saved with ``to_json`` (lists become tuples where the schema has them)."""
-    data = json.loads(text)
+    return from_dict(json.loads(text))
+
+
+def from_dict(data: Mapping[str, Any]) -> ml_collections.ConfigDict:
+    """The schema with every value of the nested dict ``data`` set (unknown keys are errors)."""
     return apply_overrides(base_config(), flatten(data))
 
 

@@ -10,16 +10,16 @@ from pathlib import Path
 from typing import Any
 
 
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     """NaN/inf are not JSON: absent classes and diverged values become ``null``."""
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
+        return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
-        return _json_safe(value.item())
+        return json_safe(value.item())
     return value
 
 
@@ -40,12 +40,12 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> Path:
-    return write_text_atomic(path, json.dumps(_json_safe(obj), indent=2, sort_keys=True) + "\n")
+    return write_text_atomic(path, json.dumps(json_safe(obj), indent=2, sort_keys=True) + "\n")
 
 
 def append_jsonl(path: str | Path, row: dict) -> None:
     with open(path, "a") as f:
-        f.write(json.dumps(_json_safe(row), sort_keys=True) + "\n")
+        f.write(json.dumps(json_safe(row), sort_keys=True) + "\n")
 
 
 def truncate_jsonl(path: str | Path, max_step: int) -> None:

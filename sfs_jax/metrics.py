@@ -1,4 +1,4 @@
-"""Evaluation metrics (confusion matrix, IoU, mIoU) and wall-clock timing helpers for FPS.
+"""Evaluation metrics: confusion matrix, IoU, mIoU.
 
 Convention: ``cm[t, p]`` counts pixels of true class ``t`` predicted as ``p``. The confusion matrix
 is built on the device (jit-able, int32 per batch) and accumulated on the host in int64, where a
@@ -7,15 +7,14 @@ long evaluation cannot overflow; IoUs are computed from the accumulated matrix.
 
 from __future__ import annotations
 
-import math
-import statistics
-import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from sfs_jax.files import json_safe
 
 IGNORE = 255
 
@@ -62,10 +61,6 @@ def iou_from_confusion_jnp(cm: jax.Array) -> tuple[jax.Array, jax.Array]:
     return iou, jnp.nanmean(iou)
 
 
-def _json_float(x: float) -> float | None:
-    return None if not math.isfinite(x) else float(x)
-
-
 def summarize(cm: np.ndarray | jax.Array, class_names: Sequence[str]) -> dict[str, Any]:
     """A JSON-ready summary: ``{"miou", "iou": {name: iou}, "pixel_accuracy"}``.
 
@@ -81,46 +76,7 @@ def summarize(cm: np.ndarray | jax.Array, class_names: Sequence[str]) -> dict[st
     iou, miou = iou_from_confusion(cm)
     total = cm.sum()
     return {
-        "miou": _json_float(miou),
-        "iou": {name: _json_float(float(v)) for name, v in zip(class_names, iou, strict=True)},
-        "pixel_accuracy": _json_float(float(np.trace(cm) / total) if total else float("nan")),
-    }
-
-
-class Timer:
-    """Context manager measuring wall-clock seconds; call ``jax.block_until_ready`` inside it."""
-
-    def __enter__(self) -> Timer:
-        self.start = time.perf_counter()
-        self.seconds = float("nan")
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.seconds = time.perf_counter() - self.start
-
-
-def time_fn(fn: Callable[..., Any], *args: Any, warmup: int = 2, runs: int = 10,
-            clock: Callable[[], float] = time.perf_counter) -> dict[str, float]:
-    """Seconds per call of ``fn(*args)``: ``{"median", "mean", "min", "max", "runs"}``.
-
-    Each call is waited for with ``jax.block_until_ready`` (JAX dispatch is asynchronous, so
-    without it one would time the dispatch). The ``warmup`` calls absorb compilation and are not
-    counted. ``clock=time.process_time`` measures CPU seconds instead of wall-clock ones: on a CPU
-    shared with other jobs and with single-threaded XLA, that is the stable measure of work.
-    """
-    if runs < 1:
-        raise ValueError(f"runs must be >= 1, got {runs}")
-    for _ in range(warmup):
-        jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(runs):
-        start = clock()
-        jax.block_until_ready(fn(*args))
-        times.append(clock() - start)
-    return {
-        "median": statistics.median(times),
-        "mean": statistics.fmean(times),
-        "min": min(times),
-        "max": max(times),
-        "runs": float(runs),
+        "miou": json_safe(miou),
+        "iou": {name: json_safe(float(v)) for name, v in zip(class_names, iou, strict=True)},
+        "pixel_accuracy": json_safe(float(np.trace(cm) / total) if total else float("nan")),
     }

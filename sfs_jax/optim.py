@@ -68,6 +68,16 @@ def backbone_mask(params: PyTree) -> PyTree:
     )
 
 
+def check_head_lr(train_config: Mapping[str, Any], params: PyTree) -> None:
+    """A ``train.head_lr_mult`` other than 1 needs backbone parameters to tell apart."""
+    head_mult = float(train_config["head_lr_mult"])
+    if head_mult != 1.0 and not any(jax.tree_util.tree_leaves(backbone_mask(params))):
+        raise ValueError(
+            f"train.head_lr_mult={head_mult} needs backbone parameters, but no parameter path "
+            "contains 'backbone'"
+        )
+
+
 def make_optimizer(train_config: Mapping[str, Any],
                    params: PyTree | None = None) -> optax.GradientTransformation:
     """SGD + momentum (``train.momentum``) with coupled weight decay (``train.weight_decay``) on
@@ -85,12 +95,9 @@ def make_optimizer(train_config: Mapping[str, Any],
     if wd:
         parts.append(optax.add_decayed_weights(wd, mask=weight_decay_mask))
     parts.append(optax.sgd(lr_schedule(train_config), momentum=momentum or None))
+    if params is not None:
+        check_head_lr(train_config, params)
     if head_mult != 1.0:
-        if params is not None and not any(jax.tree_util.tree_leaves(backbone_mask(params))):
-            raise ValueError(
-                f"train.head_lr_mult={head_mult} needs backbone parameters, but no parameter path "
-                "contains 'backbone'"
-            )
         head_mask = lambda p: jax.tree_util.tree_map(lambda b: not b, backbone_mask(p))
         parts.append(optax.masked(optax.scale(head_mult), head_mask))
     return optax.chain(*parts)

@@ -29,22 +29,16 @@ folded with the device index under 'shard_map'/'pmap'. With ``grad_accum > 1`` B
 normalises each micro-batch with its own statistics and the running averages receive ``k``
 momentum updates per step, so results differ from one big batch unless BatchNorm is frozen.
 
-``python -m sfs_jax.parallel --bench`` times the step of a small BiSeNet + DCRM on 1 and 8
-(simulated, on CPU) devices in every mode; ``--memory`` prints XLA's memory estimate of a
+``python -m sfs_jax.benchmarks.parallel --bench`` times the step of a small BiSeNet + DCRM on 1
+and 8 (simulated, on CPU) devices in every mode; ``--memory`` prints XLA's memory estimate of a
 one-device step per ``grad_accum`` (see docs/SCALING.md).
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
-import json
 import os
-import statistics
-import subprocess
-import sys
-import time
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -66,10 +60,10 @@ PyTree = Any
 # -- configuration ---------------------------------------------------------------------------------
 def parallel_settings(parallel_config: Any) -> tuple[str, int]:
     """``(mode, grad_accum)`` from ``config.parallel``, validated with errors naming the key."""
-    mode = parallel_config.get("mode", "jit")
+    mode = parallel_config.mode
     if mode not in MODES:
         raise ValueError(f"config key 'parallel.mode' must be one of {MODES}, got '{mode}'")
-    accum = parallel_config.get("grad_accum", 1)
+    accum = parallel_config.grad_accum
     if isinstance(accum, bool) or not isinstance(accum, (int, np.integer)) or accum < 1:
         raise ValueError(f"config key 'parallel.grad_accum' must be an int >= 1, got {accum!r}")
     return mode, int(accum)
@@ -346,29 +340,12 @@ def _check_model_axis(model: Any, mode: str) -> None:
             "pass axis_name=parallel.batch_norm_axis(config.parallel) to models.create")
 
 
-def create_engine(parallel_config: Any, *, model: Any, tx: Any, train_config: Any,
-                  num_classes: int, mesh: Mesh | None = None) -> Engine:
-    """Compile ``step.train_step`` and an evaluation step for ``parallel.mode`` on ``mesh``
-    (default: every device of every process); ``model`` must be built with
-    ``axis_name=batch_norm_axis(parallel_config)``. Compilation happens at the first call."""
-    mode, accum = parallel_settings(parallel_config)
-    _check_model_axis(model, mode)
-    mesh = make_mesh() if mesh is None else mesh
+def _compile(mode: str, mesh: Mesh, step_kw: dict[str, Any], local_train: Callable,
+             local_eval: Callable) -> tuple[Callable, Callable]:
+    """The train and eval steps of ``mode``: ``local_*`` are the per-device bodies."""
     n = mesh.size
     replicated = NamedSharding(mesh, P())
-    step_kw = dict(model=model, tx=tx, train_config=train_config, grad_accum=accum)
-
-    def local_train(state, batch, rng):
-        rng = jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
-        return step_lib.train_step(state, batch, rng, axis_name=AXIS, **step_kw)
-
-    def local_eval(state, batch, axis_name):
-        logits = model.apply(state.variables, batch["image"], train=False)
-        cm = confusion_matrix(jnp.argmax(logits, axis=-1), batch["label"], num_classes)
-        if axis_name is not None:
-            cm = jax.lax.psum(cm, axis_name)
-        return cm, _gathered_predictions(logits, batch.get("valid"), axis_name)
-
+    accum = step_kw["grad_accum"]
     if mode == "jit":
         def global_train(state, batch, rng):
             batch = {k: _interleave_micro(v, n, accum) for k, v in batch.items()}
@@ -400,6 +377,33 @@ def create_engine(parallel_config: Any, *, model: Any, tx: Any, train_config: An
 
         def evaluate(state, batch):
             return first(pmapped_eval(state, batch))
+    return train, evaluate
+
+
+def create_engine(parallel_config: Any, *, model: Any, tx: Any, train_config: Any,
+                  num_classes: int, mesh: Mesh | None = None) -> Engine:
+    """Compile ``step.train_step`` and an evaluation step for ``parallel.mode`` on ``mesh``
+    (default: every device of every process); ``model`` must be built with
+    ``axis_name=batch_norm_axis(parallel_config)``. Compilation happens at the first call."""
+    mode, accum = parallel_settings(parallel_config)
+    _check_model_axis(model, mode)
+    mesh = make_mesh() if mesh is None else mesh
+    n = mesh.size
+    replicated = NamedSharding(mesh, P())
+    step_kw = dict(model=model, tx=tx, train_config=train_config, grad_accum=accum)
+
+    def local_train(state, batch, rng):
+        rng = jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
+        return step_lib.train_step(state, batch, rng, axis_name=AXIS, **step_kw)
+
+    def local_eval(state, batch, axis_name):
+        logits = model.apply(state.variables, batch["image"], train=False)
+        cm = confusion_matrix(jnp.argmax(logits, axis=-1), batch["label"], num_classes)
+        if axis_name is not None:
+            cm = jax.lax.psum(cm, axis_name)
+        return cm, _gathered_predictions(logits, batch.get("valid"), axis_name)
+
+    train, evaluate = _compile(mode, mesh, step_kw, local_train, local_eval)
 
     def train_step(state: PyTree, batch: Mapping[str, Any], rng: jax.Array
                    ) -> tuple[PyTree, dict[str, jax.Array]]:
@@ -420,147 +424,3 @@ def create_engine(parallel_config: Any, *, model: Any, tx: Any, train_config: An
 
     return Engine(mesh=mesh, train_step=train_step, eval_step=eval_step, mode=mode,
                   grad_accum=accum)
-
-
-# -- python -m sfs_jax.parallel --bench ------------------------------------------------------------
-def _bench_worker(args: argparse.Namespace) -> list[dict[str, Any]]:
-    """Time the train step of every mode on the first ``args.num_devices`` devices."""
-    import ml_collections
-
-    from sfs_jax import config as config_lib
-    from sfs_jax import models, optim
-
-    devices = jax.devices()[: args.num_devices]
-    if len(devices) < args.num_devices:
-        raise SystemExit(f"asked for {args.num_devices} devices, {jax.default_backend()} has "
-                         f"{len(devices)}")
-    tc = config_lib.base_config().train
-    num_classes = 11
-    dcrm = dict(config_lib.base_config().model.dcrm)
-    rng = np.random.default_rng(0)
-    batch = {"image": rng.integers(0, 256, (args.batch, args.size, args.size, 3), np.uint8),
-             "label": rng.integers(0, num_classes, (args.batch, args.size, args.size), np.int32)}
-    state = tx = None
-    results = []
-    for mode in args.modes.split(","):
-        pc = ml_collections.ConfigDict({"mode": mode, "grad_accum": int(args.grad_accum)})
-        model = models.create(args.model, num_classes, dcrm=dcrm, width=args.width,
-                              axis_name=batch_norm_axis(pc))
-        if state is None:
-            tx = optim.make_optimizer(tc)
-            state = jax.device_get(step_lib.create_train_state(
-                jax.random.key(0), model, tx, (1, args.size, args.size, 3)))
-        engine = create_engine(pc, model=model, tx=tx, train_config=tc,
-                               num_classes=num_classes, mesh=make_mesh(devices))
-        s = engine.put_state(state)
-        start = time.perf_counter()
-        s, m = engine.train_step(s, engine.put_batch(batch), jax.random.key(0))
-        jax.block_until_ready(m)
-        compile_s = time.perf_counter() - start
-        times = []
-        for i in range(args.steps):
-            start = time.perf_counter()
-            s, m = engine.train_step(s, engine.put_batch(batch), jax.random.key(i))
-            jax.block_until_ready((s, m))
-            times.append(time.perf_counter() - start)
-        step_s = statistics.median(times)
-        results.append({
-            "mode": mode, "devices": len(devices), "platform": devices[0].platform,
-            "model": args.model, "size": args.size, "global_batch": args.batch,
-            "grad_accum": int(args.grad_accum), "first_step_s": round(compile_s, 2),
-            "step_ms": round(1e3 * step_s, 1), "images_per_s": round(args.batch / step_s, 2),
-            "loss": float(m["loss"])})
-    return results
-
-
-def _memory(args: argparse.Namespace) -> int:
-    """Compile (without running) the one-device train step for a per-device batch and print XLA's
-    memory analysis for each ``--grad-accum`` value: will it fit a card?"""
-    from sfs_jax import config as config_lib
-    from sfs_jax import models, optim
-
-    tc = config_lib.apply_overrides(config_lib.base_config(), {"train.dtype": args.dtype}).train
-    dtype = jnp.bfloat16 if args.dtype == "bfloat16" else jnp.float32
-    model = models.create(args.model, 11, dcrm=dict(config_lib.base_config().model.dcrm),
-                          width=args.width, dtype=dtype)
-    tx = optim.make_optimizer(tc)
-    key = jax.random.key(0)
-    state = jax.eval_shape(functools.partial(step_lib.create_train_state, model=model, tx=tx,
-                                             image_shape=(1, 64, 64, 3)), key)
-    shape = (args.batch, args.size, args.size)
-    batch = {"image": jax.ShapeDtypeStruct((*shape, 3), jnp.uint8),
-             "label": jax.ShapeDtypeStruct(shape, jnp.int32)}
-    for accum in (int(k) for k in str(args.grad_accum).split(",")):
-        fn = jax.jit(functools.partial(step_lib.train_step, model=model, tx=tx,
-                                       train_config=tc, grad_accum=accum), donate_argnums=(0,))
-        start = time.perf_counter()
-        mem = fn.lower(state, batch, key).compile().memory_analysis()
-        gib = lambda b: round(b / 2**30, 3)
-        print(json.dumps({
-            "model": args.model, "platform": jax.default_backend(), "dtype": args.dtype,
-            "per_device_batch": args.batch, "size": args.size, "grad_accum": accum,
-            "temp_gib": gib(mem.temp_size_in_bytes), "argument_gib": gib(
-                mem.argument_size_in_bytes), "output_gib": gib(mem.output_size_in_bytes),
-            "alias_gib": gib(mem.alias_size_in_bytes),
-            "compile_s": round(time.perf_counter() - start, 1)}), flush=True)
-    return 0
-
-
-def _bench(args: argparse.Namespace) -> int:
-    """One worker process per device count (simulated CPU devices need their own process)."""
-    rows = []
-    for count in (int(c) for c in args.devices.split(",")):
-        env = dict(os.environ)
-        flags = env.get("XLA_FLAGS", "")
-        env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={count}".strip()
-        cmd = [sys.executable, "-m", "sfs_jax.parallel", "--bench-worker",
-               "--num-devices", str(count), "--modes", args.modes, "--model", args.model,
-               "--width", str(args.width), "--size", str(args.size), "--batch", str(args.batch),
-               "--steps", str(args.steps), "--grad-accum", str(args.grad_accum)]
-        done = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
-        if done.returncode:
-            print(done.stderr[-2000:], file=sys.stderr)
-            return done.returncode
-        for line in done.stdout.splitlines():
-            if line.startswith("{"):
-                rows.append(json.loads(line))
-                print(line, flush=True)
-    print(f"{'mode':<10} {'devices':>7} {'step ms':>9} {'img/s':>8} {'first step s':>13}")
-    for r in rows:
-        print(f"{r['mode']:<10} {r['devices']:>7} {r['step_ms']:>9.1f} {r['images_per_s']:>8.2f} "
-              f"{r['first_step_s']:>13.1f}")
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m sfs_jax.parallel", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--bench", action="store_true", help="time the step on --devices counts")
-    p.add_argument("--bench-worker", action="store_true", help=argparse.SUPPRESS)
-    p.add_argument("--memory", action="store_true",
-                   help="print XLA's memory analysis of the one-device step (--batch per device)")
-    p.add_argument("--dtype", default="float32", help="--memory: float32 | bfloat16")
-    p.add_argument("--devices", default="1,8", help="device counts to compare (default 1,8)")
-    p.add_argument("--num-devices", type=int, default=1, help=argparse.SUPPRESS)
-    p.add_argument("--modes", default=",".join(MODES))
-    p.add_argument("--model", default="bisenet")
-    p.add_argument("--width", type=int, default=128)
-    p.add_argument("--size", type=int, default=64, help="square crop size")
-    p.add_argument("--batch", type=int, default=8, help="global batch")
-    p.add_argument("--steps", type=int, default=5, help="timed steps (median reported)")
-    p.add_argument("--grad-accum", default="1", help="micro-batches (--memory: a list, 1,2,4)")
-    args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    if args.bench_worker:
-        for row in _bench_worker(args):
-            print(json.dumps(row), flush=True)
-        return 0
-    if args.memory:
-        return _memory(args)
-    if args.bench:
-        return _bench(args)
-    p.print_help()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

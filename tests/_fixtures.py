@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from sfs_jax import config as config_lib
-from sfs_jax import train
 from sfs_jax.data.synthetic import SyntheticSource
-from sfs_jax.predictor import Predictor
+from sfs_jax.deploy.predictor import Predictor
+from sfs_jax.training import train
 
 SIZE = (32, 48)  # (h, w) of the synthetic scenes the tiny model is trained on
 

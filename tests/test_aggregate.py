@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from sfs_jax import aggregate as agg
 from sfs_jax import config as config_lib
+from sfs_jax.studies import aggregate as agg
 
 
 def write_run(root: Path, name: str, overrides: dict, evaluation: dict | None) -> dict:

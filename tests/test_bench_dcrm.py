@@ -7,7 +7,7 @@ import json
 import jax
 import numpy as np
 
-from sfs_jax import bench_dcrm
+from sfs_jax.benchmarks import dcrm as bench_dcrm
 from sfs_jax.models import dcrm
 
 

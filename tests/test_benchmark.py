@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import pytest
 from _model_helpers import StandInNet
 
-from sfs_jax import benchmark, models
+from sfs_jax import cli, models, timing
+from sfs_jax.benchmarks import model as benchmark
 
 
 class _TinyNet(StandInNet):
@@ -67,16 +68,16 @@ def test_benchmark_batch_dtype_and_bad_key(capsys):
 
 
 def test_config_flags_are_split_from_the_rest():
-    rest, overrides = benchmark.split_config_flags(
+    config_args, rest = cli.split_config_args(
         ["--model", "x", "--config.train.lr=0.1", "--config.data.crop", "(8,8)", "--runs", "3"])
     assert rest == ["--model", "x", "--runs", "3"]
-    assert overrides == ["train.lr=0.1", "data.crop=(8,8)"]
+    assert config_args == ["--config.train.lr=0.1", "--config.data.crop", "(8,8)"]
 
 
 def test_interleaved_rounds_rotate_order():
     calls = []
     cands = {n: (lambda n=n: calls.append(n) or jnp.zeros(()), ()) for n in "abc"}
-    times = benchmark.time_interleaved(cands, runs=2, warmup=1)
+    times = timing.time_interleaved(cands, runs=2, warmup=1)
     assert calls == list("abc" "bca" "cab")
     assert {k: len(v) for k, v in times.items()} == {"a": 2, "b": 2, "c": 2}
 

@@ -16,8 +16,9 @@ import pytest
 from _fixtures import scenes, tiny_predictor, tiny_workdir
 from jax import lax
 
-from sfs_jax import export as ex
-from sfs_jax.predictor import Predictor
+from sfs_jax.deploy import artifact, onnx
+from sfs_jax.deploy import export as ex
+from sfs_jax.deploy.predictor import Predictor
 
 H, W = 45, 61
 
@@ -39,7 +40,7 @@ def sharpened():
         return x
 
     variables = jax.tree_util.tree_map_with_path(change, jax.device_get(p.variables))
-    fn = ex.inference_function(p.model, variables)
+    fn = artifact.inference_function(p.model, variables)
     images = scenes(2, size=(H, W))[0]
     reference = jax.device_get(jax.jit(fn)(images[:1]))
     return p, fn, images, reference
@@ -48,14 +49,14 @@ def sharpened():
 @pytest.fixture(scope="module")
 def stablehlo_file(sharpened, tmp_path_factory):
     p, fn, _, _ = sharpened
-    spec = ex.input_spec(H, W, batch=None)  # any batch size
+    spec = artifact.input_spec(H, W, batch=None)  # any batch size
     path = tmp_path_factory.mktemp("export") / "model.jaxexport"
-    return ex.export_stablehlo(fn, spec, path, ex.sidecar(spec.shape, p.class_table,
+    return artifact.export_stablehlo(fn, spec, path, artifact.sidecar(spec.shape, p.class_table,
                                                           fmt="jax.export"))
 
 
 def assert_agree(reference, other, score_tol=1e-4):
-    got = ex.agreement(reference, other)
+    got = onnx.agreement(reference, other)
     assert got["same_ids"] >= 0.999, got
     assert got["max_score_diff"] < score_tol, got
 
@@ -74,16 +75,16 @@ def test_reference_is_not_trivial(sharpened):
 def test_max_pool_rewrite_is_exact(shape, window, strides, padding):
     x = np.random.default_rng(1).standard_normal(shape).astype(np.float32)
     ref = lax.reduce_window(x, -np.inf, lax.max, window, strides, padding)
-    got = ex.max_pool_by_slices(x, window_dimensions=window, window_strides=strides,
+    got = onnx.max_pool_by_slices(x, window_dimensions=window, window_strides=strides,
                                 padding=padding)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
 
 
 def test_simplified_graph_folds_constants_and_has_no_window_max(sharpened):
     p, fn, images, reference = sharpened
-    spec = ex.input_spec(H, W, 1)
+    spec = artifact.input_spec(H, W, 1)
     plain = jax.make_jaxpr(fn)(spec)
-    simple = jax.make_jaxpr(ex.simplified(fn, spec))(spec)
+    simple = jax.make_jaxpr(onnx.simplified(fn, spec))(spec)
 
     def prims(closed):
         return [e.primitive.name for e in closed.jaxpr.eqns]
@@ -98,13 +99,13 @@ def test_onnx_matches_jax_in_onnxruntime(sharpened, tmp_path):
     pytest.importorskip("jax2onnx")
     pytest.importorskip("onnxruntime")
     p, fn, images, reference = sharpened
-    spec = ex.input_spec(H, W, 1)
-    path = ex.export_onnx(fn, spec, tmp_path / "model.onnx",
-                          ex.sidecar(spec.shape, p.class_table, fmt="onnx"))
-    runner = ex.OnnxRunner(path)
+    spec = artifact.input_spec(H, W, 1)
+    path = onnx.export_onnx(fn, spec, tmp_path / "model.onnx",
+                          artifact.sidecar(spec.shape, p.class_table, fmt="onnx"))
+    runner = onnx.OnnxRunner(path)
     assert runner.class_table.names == p.class_table.names
     assert_agree(reference, runner(images[:1]))
-    meta = json.loads(ex.sidecar_path(path).read_text())
+    meta = json.loads(artifact.sidecar_path(path).read_text())
     assert meta["input_shape"] == [1, H, W, 3] and meta["color"] == "rgb"
     # the operators DCRM needs are there (conv, pooling as ReduceMax, resize as einsum, mean)
     assert {"Conv", "ReduceMax", "Einsum"} <= set(meta["onnx_operators"])
@@ -154,7 +155,7 @@ def test_cli_exports_both_formats(tmp_path, capsys):
     meta = json.loads((tmp_path / f"model_{H}x{W}.jaxexport.json").read_text())
     assert meta["source"]["checkpoint"] == "best" and meta["model"]["name"] == "bisenet"
     assert meta["source"]["step"] == 2 and meta["classes"]["name"] == "sfs"
-    scores, ids = ex.OnnxRunner(report["onnx"])(scenes(1, size=(H, W))[0])
+    scores, ids = onnx.OnnxRunner(report["onnx"])(scenes(1, size=(H, W))[0])
     assert scores.shape == (1, H, W, 11) and ids.shape == (1, H, W)
     np.testing.assert_allclose(scores.sum(-1), 1.0, atol=1e-5)
 
@@ -165,8 +166,8 @@ def test_cli_and_loader_errors_name_the_file(tmp_path, capsys):
     assert "nowhere" in capsys.readouterr().err
     bad = tmp_path / "bad.jaxexport"
     bad.write_bytes(b"not a module")
-    with pytest.raises(ex.ExportError, match="sidecar"):
-        ex.load_stablehlo(bad)
-    ex.sidecar_path(bad).write_text(json.dumps({"input_shape": [1, 8, 8, 3], "classes": {}}))
-    with pytest.raises(ex.ExportError, match="bad.jaxexport"):
-        ex.load_stablehlo(bad)
+    with pytest.raises(artifact.ExportError, match="sidecar"):
+        artifact.load_stablehlo(bad)
+    artifact.sidecar_path(bad).write_text(json.dumps({"input_shape": [1, 8, 8, 3], "classes": {}}))
+    with pytest.raises(artifact.ExportError, match="bad.jaxexport"):
+        artifact.load_stablehlo(bad)

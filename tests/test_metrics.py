@@ -8,13 +8,12 @@ import numpy as np
 import pytest
 
 from sfs_jax.metrics import (
-    Timer,
     confusion_matrix,
     iou_from_confusion,
     iou_from_confusion_jnp,
     summarize,
-    time_fn,
 )
+from sfs_jax.timing import Timer, time_fn
 
 C = 6
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from _fixtures import SIZE, scenes, tiny_predictor, tiny_workdir
 
-from sfs_jax import predict
-from sfs_jax import video as video_lib
-from sfs_jax.predictor import Predictor
+from sfs_jax.deploy import predict
+from sfs_jax.deploy import video as video_lib
+from sfs_jax.deploy.predictor import Predictor
 
 
 def test_video_round_trip(tmp_path):

@@ -10,8 +10,8 @@ import pytest
 import torch
 from _fixtures import SIZE, scenes, tiny_predictor
 
-from sfs_jax import traversability as trav
-from sfs_jax.predictor import Predictor, resize_nearest
+from sfs_jax.deploy import traversability as trav
+from sfs_jax.deploy.predictor import Predictor, resize_nearest
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,8 @@ import ml_collections
 import pytest
 
 from sfs_jax import config as config_lib
-from sfs_jax import sweep as sweep_lib
+from sfs_jax.studies import naming, runner, sweep_cli
+from sfs_jax.studies import spec as spec_lib
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -20,7 +21,7 @@ def tiny_sweep(**changes):
             "grid": {"model.name": ["bisenet", "swiftnet"], "model.dcrm.enabled": [False, True]},
             "seeds": [0, 1], "group_by": ["model.name", "model.dcrm.enabled"]}
     spec.update(changes)
-    return sweep_lib.sweep_from_dict(spec)
+    return spec_lib.sweep_from_dict(spec)
 
 
 class FakeRun:
@@ -50,24 +51,24 @@ class FakeRun:
 
 
 def test_product_order_and_size():
-    runs = sweep_lib.product({"a": [1, 2, 3], "b": ["x", "y"]})
+    runs = spec_lib.product({"a": [1, 2, 3], "b": ["x", "y"]})
     assert runs == [{"a": a, "b": b} for a in (1, 2, 3) for b in ("x", "y")]
-    with pytest.raises(sweep_lib.SweepError, match="'b'"):
-        sweep_lib.product({"a": [1], "b": "xy"})
+    with pytest.raises(spec_lib.SweepError, match="'b'"):
+        spec_lib.product({"a": [1], "b": "xy"})
 
 
 def test_one_at_a_time_around_centre():
-    runs = sweep_lib.one_at_a_time({"lr": 0.01, "wd": 5e-4}, {"lr": [0.1, 0.01, 0.001],
+    runs = spec_lib.one_at_a_time({"lr": 0.01, "wd": 5e-4}, {"lr": [0.1, 0.01, 0.001],
                                                               "wd": [5e-5, 5e-4]})
     assert runs == [{"lr": 0.01, "wd": 5e-4}, {"lr": 0.1, "wd": 5e-4}, {"lr": 0.001, "wd": 5e-4},
                     {"lr": 0.01, "wd": 5e-5}]
-    with pytest.raises(sweep_lib.SweepError, match="power"):
-        sweep_lib.one_at_a_time({"lr": 0.01}, {"power": [0.9]})
+    with pytest.raises(spec_lib.SweepError, match="power"):
+        spec_lib.one_at_a_time({"lr": 0.01}, {"power": [0.9]})
 
 
 def test_expand_crosses_seeds_and_layers_overrides():
     sweep = tiny_sweep(fixed={"train.steps": 7})
-    runs = sweep_lib.expand(sweep, {"train.lr": 0.5})
+    runs = spec_lib.expand(sweep, {"train.lr": 0.5})
     assert len(runs) == 4 * 2
     first = runs[0]
     assert first.name == "model.name=bisenet,dcrm.enabled=False/seed=0"
@@ -81,20 +82,20 @@ def test_table_sweep_files_expand_to_the_papers_sizes():
     sizes = {"table1_dcrm": 30, "table2_ablation": 20, "table3_compare": 45,
              "table4_hparams": 35}
     for name, size in sizes.items():
-        sweep = sweep_lib.load_sweep(REPO / "experiments" / f"{name}.py")
-        runs = sweep_lib.expand(sweep)
+        sweep = spec_lib.load_sweep(REPO / "experiments" / f"{name}.py")
+        runs = spec_lib.expand(sweep)
         assert len(runs) == size, name
-        configs = sweep_lib.build_configs(sweep, runs)
+        configs = spec_lib.build_configs(sweep, runs)
         assert len(configs) == size
-    t3 = sweep_lib.load_sweep(REPO / "experiments" / "table3_compare.py")
+    t3 = spec_lib.load_sweep(REPO / "experiments" / "table3_compare.py")
     nets = {(c.model.name, c.model.dcrm.enabled)
-            for c in sweep_lib.build_configs(t3, sweep_lib.expand(t3)).values()}
+            for c in spec_lib.build_configs(t3, spec_lib.expand(t3)).values()}
     assert nets == {("bisenet", True), ("swiftnet", True), ("afpnet", True),
                     *((n, d) for n in ("segnet", "inception_fcn", "erfpspnet")
                       for d in (False, True))}
-    t4 = sweep_lib.load_sweep(REPO / "experiments" / "table4_hparams.py")
+    t4 = spec_lib.load_sweep(REPO / "experiments" / "table4_hparams.py")
     settings = {(c.train.lr, c.train.weight_decay, c.train.power)
-                for c in sweep_lib.build_configs(t4, sweep_lib.expand(t4)).values()}
+                for c in spec_lib.build_configs(t4, spec_lib.expand(t4)).values()}
     assert settings == {(0.01, 5e-4, 0.9), (0.1, 5e-4, 0.9), (0.001, 5e-4, 0.9),
                         (0.01, 5e-5, 0.9), (0.01, 5e-3, 0.9), (0.01, 5e-4, 0.85),
                         (0.01, 5e-4, 0.95)}
@@ -103,8 +104,8 @@ def test_table_sweep_files_expand_to_the_papers_sizes():
 def test_names_deterministic_unique_and_filesystem_safe():
     sweep = tiny_sweep(runs={"static filter/odd 'name'": {"model.dcrm.filter": "static"}},
                        grid={"data.crop": [(64, 96)], "train.lr": [0.1, 1e-5]})
-    a = [r.name for r in sweep_lib.expand(sweep)]
-    b = [r.name for r in sweep_lib.expand(tiny_sweep(
+    a = [r.name for r in spec_lib.expand(sweep)]
+    b = [r.name for r in spec_lib.expand(tiny_sweep(
         runs={"static filter/odd 'name'": {"model.dcrm.filter": "static"}},
         grid={"data.crop": [(64, 96)], "train.lr": [0.1, 1e-5]}))]
     assert a == b
@@ -119,7 +120,7 @@ def test_names_deterministic_unique_and_filesystem_safe():
 
 
 def test_abbreviations_keep_keys_apart():
-    ab = sweep_lib.abbreviations(["train.lr", "model.dcrm.enabled", "model.name", "a.x.pool",
+    ab = naming.abbreviations(["train.lr", "model.dcrm.enabled", "model.name", "a.x.pool",
                                   "b.x.pool", "seed"])
     assert ab == {"train.lr": "lr", "model.dcrm.enabled": "dcrm.enabled",
                   "model.name": "model.name", "a.x.pool": "a.x.pool", "b.x.pool": "b.x.pool",
@@ -127,12 +128,12 @@ def test_abbreviations_keep_keys_apart():
 
 
 def test_colliding_names_and_bad_sweep_keys_are_errors():
-    with pytest.raises(sweep_lib.SweepError, match="share the workdir"):
-        sweep_lib.expand(tiny_sweep(grid=None, runs=[{"data.root": "a/b"}, {"data.root": "a_b"}]))
-    with pytest.raises(sweep_lib.SweepError, match="gridd"):
-        sweep_lib.sweep_from_dict({"base": "x.py", "gridd": {}})
-    with pytest.raises(sweep_lib.SweepError, match="model.name"):
-        sweep_lib.expand(tiny_sweep(), {"model.name": "afpnet"})
+    with pytest.raises(spec_lib.SweepError, match="share the workdir"):
+        spec_lib.expand(tiny_sweep(grid=None, runs=[{"data.root": "a/b"}, {"data.root": "a_b"}]))
+    with pytest.raises(spec_lib.SweepError, match="gridd"):
+        spec_lib.sweep_from_dict({"base": "x.py", "gridd": {}})
+    with pytest.raises(spec_lib.SweepError, match="model.name"):
+        spec_lib.expand(tiny_sweep(), {"model.name": "afpnet"})
 
 
 # ----------------------------------------------------------------------------- running
@@ -142,19 +143,19 @@ def test_unknown_key_fails_before_any_run(tmp_path):
     fake = FakeRun()
     # Only the last run has the typo: the whole grid is validated first.
     sweep = tiny_sweep(runs=[{"train.lr": 0.1}, {"train.lrr": 0.2}], grid=None)
-    with pytest.raises(sweep_lib.SweepError, match="train.lrr"):
-        sweep_lib.run_sweep(sweep, tmp_path, run_fn=fake, progress=False)
+    with pytest.raises(spec_lib.SweepError, match="train.lrr"):
+        runner.run_sweep(sweep, tmp_path, run_fn=fake, progress=False)
     assert fake.calls == []
     assert not (tmp_path / "sweep.json").exists()
-    with pytest.raises(sweep_lib.SweepError, match="--set: unknown config key 'data.nope'"):
-        sweep_lib.run_sweep(tiny_sweep(), tmp_path, set_overrides=["data.nope=1"], run_fn=fake,
+    with pytest.raises(spec_lib.SweepError, match="--set: unknown config key 'data.nope'"):
+        runner.run_sweep(tiny_sweep(), tmp_path, set_overrides=["data.nope=1"], run_fn=fake,
                             progress=False)
     assert fake.calls == []
 
 
 def test_runs_all_then_skips_finished(tmp_path):
     fake = FakeRun()
-    result = sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=fake, progress=False,
+    result = runner.run_sweep(tiny_sweep(), tmp_path, run_fn=fake, progress=False,
                                  set_overrides=["train.steps=3"])
     assert result.ok and len(fake.calls) == 8 and len(set(fake.calls)) == 8
     config = json.loads((tmp_path / "model.name=swiftnet,dcrm.enabled=True/seed=1/config.json")
@@ -164,12 +165,12 @@ def test_runs_all_then_skips_finished(tmp_path):
     assert [r["state"] for r in record["runs"]] == ["done"] * 8
     assert (tmp_path / "summary.md").is_file() and (tmp_path / "summary.png").is_file()
     again = FakeRun()
-    result = sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=again, progress=False,
+    result = runner.run_sweep(tiny_sweep(), tmp_path, run_fn=again, progress=False,
                                  set_overrides=["train.steps=3"])
     assert again.calls == [] and result.ok
     # The same folder with another budget is refused rather than silently mixed.
-    with pytest.raises(sweep_lib.SweepError, match="train.steps"):
-        sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=again, progress=False,
+    with pytest.raises(spec_lib.SweepError, match="train.steps"):
+        runner.run_sweep(tiny_sweep(), tmp_path, run_fn=again, progress=False,
                             set_overrides=["train.steps=4"])
 
 
@@ -177,7 +178,7 @@ def test_runs_all_then_skips_finished(tmp_path):
 def test_killed_sweep_resumes_only_unfinished_runs(tmp_path, exc):
     killed = FakeRun(interrupt={"swiftnet-False-0"}, exc=exc)
     with pytest.raises(exc):
-        sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=killed, progress=False,
+        runner.run_sweep(tiny_sweep(), tmp_path, run_fn=killed, progress=False,
                             aggregate=False)
     assert killed.calls == ["bisenet-False-0", "bisenet-False-1", "bisenet-True-0",
                             "bisenet-True-1", "swiftnet-False-0"]
@@ -186,7 +187,7 @@ def test_killed_sweep_resumes_only_unfinished_runs(tmp_path, exc):
     assert states["model.name=swiftnet,dcrm.enabled=False/seed=0"] == "interrupted"
     assert list(states.values()).count("done") == 4
     resumed = FakeRun()
-    assert sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=resumed, progress=False).ok
+    assert runner.run_sweep(tiny_sweep(), tmp_path, run_fn=resumed, progress=False).ok
     # The interrupted run's workdir (with its checkpoint) is handed back to run_fn to resume.
     assert resumed.calls == ["swiftnet-False-0", "swiftnet-False-1", "swiftnet-True-0",
                              "swiftnet-True-1"]
@@ -203,7 +204,7 @@ def test_failed_run_is_recorded_and_others_continue(tmp_path):
         " 'group_by': ['model.name', 'model.dcrm.enabled']}\n")
     fake = FakeRun(fail={"bisenet-True-1"})
     out = tmp_path / "out"
-    rc = sweep_lib.main([str(sweep_file), "--workdir", str(out), "--no-progress"], run_fn=fake)
+    rc = sweep_cli.main([str(sweep_file), "--workdir", str(out), "--no-progress"], run_fn=fake)
     assert rc == 1
     assert len(fake.calls) == 8
     bad = out / "model.name=bisenet,dcrm.enabled=True/seed=1"
@@ -217,7 +218,7 @@ def test_failed_run_is_recorded_and_others_continue(tmp_path):
     assert "Failures" in summary and "boom in bisenet-True-1" in summary
     # A second invocation retries only the failed run; success clears its error.
     retry = FakeRun()
-    assert sweep_lib.main([str(sweep_file), "--workdir", str(out), "--no-progress"],
+    assert sweep_cli.main([str(sweep_file), "--workdir", str(out), "--no-progress"],
                           run_fn=retry) == 0
     assert retry.calls == ["bisenet-True-1"] and not (bad / "error.json").exists()
 
@@ -229,15 +230,15 @@ def test_cli_dry_run_only_and_unknown_key(tmp_path, capsys):
         "    return {'base': 'configs/default.py', 'grid': {'model.dcrm.enabled': [False, True]},"
         " 'seeds': [0, 1, 2]}\n")
     fake = FakeRun()
-    assert sweep_lib.main([str(sweep_file), "--workdir", str(tmp_path / "o"), "--dry-run"],
+    assert sweep_cli.main([str(sweep_file), "--workdir", str(tmp_path / "o"), "--dry-run"],
                           run_fn=fake) == 0
     out = capsys.readouterr().out
     assert fake.calls == [] and "6 runs" in out and "dcrm.enabled=True/seed=2" in out
     assert not (tmp_path / "o").exists()
-    assert sweep_lib.main([str(sweep_file), "--workdir", str(tmp_path / "o"), "--only",
+    assert sweep_cli.main([str(sweep_file), "--workdir", str(tmp_path / "o"), "--only",
                            "seed=2", "--no-progress"], run_fn=fake) == 0
     assert fake.calls == ["bisenet-False-2", "bisenet-True-2"]
-    assert sweep_lib.main([str(sweep_file), "--workdir", str(tmp_path / "o"),
+    assert sweep_cli.main([str(sweep_file), "--workdir", str(tmp_path / "o"),
                            "--set", "train.bogus=1"], run_fn=fake) == 2
     assert "train.bogus" in capsys.readouterr().err
     assert len(fake.calls) == 2
@@ -246,7 +247,7 @@ def test_cli_dry_run_only_and_unknown_key(tmp_path, capsys):
 def test_subprocess_config_file_round_trips(tmp_path):
     config = config_lib.apply_overrides(config_lib.base_config(),
                                         {"model.name": "swiftnet", "data.crop": [32, 48]})
-    path = sweep_lib._write_config_file(tmp_path, config)
+    path = runner._write_config_file(tmp_path, config)
     loaded = config_lib.load_config_file(path)
     assert isinstance(loaded, ml_collections.ConfigDict)
     assert config_lib.to_json(loaded) == config_lib.to_json(config)
@@ -257,7 +258,7 @@ def test_subprocess_config_file_round_trips(tmp_path):
 def test_subprocess_failure_is_recorded_with_the_log_tail(tmp_path):
     # The child `python -m sfs_jax.train` stops at model creation, before any compilation.
     sweep = tiny_sweep(grid=None, runs=[{"model.name": "no_such_net"}], seeds=None)
-    result = sweep_lib.run_sweep(sweep, tmp_path, run_fn=sweep_lib.run_in_subprocess,
+    result = runner.run_sweep(sweep, tmp_path, run_fn=runner.run_in_subprocess,
                                  progress=False, aggregate=False)
     assert result.failed == ["model.name=no_such_net"]
     err = json.loads((tmp_path / "model.name=no_such_net" / "error.json").read_text())
@@ -266,7 +267,7 @@ def test_subprocess_failure_is_recorded_with_the_log_tail(tmp_path):
 
 
 def test_eval_split_evaluates_each_finished_run_once(tmp_path, monkeypatch):
-    from sfs_jax import evaluate
+    from sfs_jax.training import evaluate
 
     calls, broken = [], {"model.name=swiftnet,dcrm.enabled=True/seed=1"}
 
@@ -280,7 +281,7 @@ def test_eval_split_evaluates_each_finished_run_once(tmp_path, monkeypatch):
         return {}, Path(out)
 
     monkeypatch.setattr(evaluate, "evaluate_workdir", fake_evaluate)
-    result = sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=FakeRun(), progress=False,
+    result = runner.run_sweep(tiny_sweep(), tmp_path, run_fn=FakeRun(), progress=False,
                                  eval_splits=["test"])
     assert len(calls) == 8 and {c[1:] for c in calls} == {("test", "best")}
     assert not result.ok and result.failed == []
@@ -292,7 +293,7 @@ def test_eval_split_evaluates_each_finished_run_once(tmp_path, monkeypatch):
     calls.clear()
     broken.clear()
     again = FakeRun()
-    assert sweep_lib.run_sweep(tiny_sweep(), tmp_path, run_fn=again, progress=False,
+    assert runner.run_sweep(tiny_sweep(), tmp_path, run_fn=again, progress=False,
                                eval_splits=["test"]).ok
     assert again.calls == [] and [c[0] for c in calls] == [
         "model.name=swiftnet,dcrm.enabled=True/seed=1"]

@@ -15,7 +15,9 @@ import pytest
 
 from sfs_jax import checkpoint as checkpoint_lib
 from sfs_jax import config as config_lib
-from sfs_jax import parallel, train
+from sfs_jax import parallel
+from sfs_jax import run as run_lib
+from sfs_jax.training import train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -33,7 +35,7 @@ def tiny_config(**overrides) -> config_lib.ml_collections.ConfigDict:
 
 
 def final_params(workdir: Path, config) -> dict:
-    r = train.build_run(config)
+    r = run_lib.build_run(config)
     state, _, _ = checkpoint_lib.Checkpointer(workdir / "checkpoints").restore(
         "last", r.engine.get_state(r.state))
     return jax.device_get(state.params)
@@ -189,7 +191,7 @@ def test_cli_writes_every_artefact(tmp_path):
 
     # The evaluation command on the same checkpoint and images reproduces eval.json; another
     # split gets its own file and leaves eval.json alone; a missing workdir is one clear error.
-    from sfs_jax import evaluate
+    from sfs_jax.training import evaluate
 
     base = ["--workdir", str(workdir), "--checkpoint", "last", "--num-images", "2"]
     assert evaluate.main([*base, "--out", str(tmp_path / "again.json")]) == 0

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import yaml
 
-from sfs_jax import traversability as trav
 from sfs_jax.classes import CAMVID_CLASSES, IGNORE, SFS_CLASSES
+from sfs_jax.deploy import traversability as trav
 
 EXPECTED_DEFAULT = {  # the paper's delivery-robot example (grass as caution)
     "Non-traversable": 0, "Asphalt road": 0, "Crosswalk": 2, "Sidewalk": 2, "Indoor floor": 2,

@@ -8,6 +8,7 @@ first use: scanning a dataset does not pay for it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from sfs_jax.classes import CAMVID_CLASSES, ClassTable, get_class_table
@@ -20,17 +21,32 @@ from sfs_jax.data.sources import (
 )
 from sfs_jax.data.synthetic import SyntheticSource
 
-SOURCES = ("synthetic", "folder", "camvid")
+# data.source name -> builder(data_config, split, table) of a random-access source.
+SOURCES: dict[str, Callable[[Any, str, ClassTable], Any]] = {}
 _LOADER_NAMES = ("make_train_loader", "eval_batches", "TrainLoader")
 
+
+def register_source(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Decorator adding a source builder ``fn(data_config, split, table)`` as ``data.source``
+    ``name`` (the ``split`` is the canonical train/val/test or another name)."""
+
+    def add(builder: Callable[..., Any]) -> Callable[..., Any]:
+        if name in SOURCES and SOURCES[name] is not builder:
+            raise ValueError(f"data source '{name}' is already registered")
+        SOURCES[name] = builder
+        return builder
+
+    return add
+
+
 __all__ = ["SOURCES", "DatasetError", "FolderSource", "SyntheticSource", "build_source",
-           "class_table", "split_name", *_LOADER_NAMES]
+           "class_table", "register_source", "split_name", *_LOADER_NAMES]
 
 
 def class_table(data_config: Any) -> ClassTable:
     """The class table of ``data.classes``; CamVid with the default 'sfs' uses CamVid's table."""
-    spec = data_config.get("classes", "sfs")
-    if data_config.get("source", "synthetic") == "camvid" and spec == "sfs":
+    spec = data_config.classes
+    if data_config.source == "camvid" and spec == "sfs":
         return CAMVID_CLASSES
     return get_class_table(spec)
 
@@ -39,34 +55,40 @@ def split_name(data_config: Any, split: str) -> str:
     """'train' | 'val' | 'test' -> the dataset's own name (``data.<split>_split``); other names
     pass through."""
     key = f"{split}_split"
-    return str(data_config.get(key, split)) if split in ("train", "val", "test") else split
+    return str(data_config[key]) if split in ("train", "val", "test") else split
 
 
 def build_source(data_config: Any, split: str):
     """The random-access source of one split (see ``data.source``)."""
-    kind = data_config.get("source", "synthetic")
-    table = class_table(data_config)
-    if kind == "synthetic":
-        if split not in ("train", "val", "test"):
-            raise ValueError(f"synthetic scenes have splits train/val/test, not '{split}'")
-        count = int(data_config.synthetic_count)
-        if split != "train":
-            count = max(1, count // 4)
-        return SyntheticSource(count, tuple(data_config.synthetic_size),
-                               seed=int(data_config.get("synthetic_seed", 0)), split=split,
-                               table=table)
-    name = split_name(data_config, split)
-    root = data_config.get("root", "")
-    if kind == "camvid":
-        return camvid_source(root, name, table)
-    if kind == "folder":
-        return folder_source(
-            root, name, table, image_dir=data_config.get("image_dir", "images"),
-            mask_dir=data_config.get("mask_dir", "masks"),
-            list_file=data_config.get("list_file", ""),
-            mask_format=data_config.get("mask_format", "index"),
-            id_map=parse_id_map(data_config.get("id_map", ""), len(table)))
-    raise ValueError(f"data.source must be one of {SOURCES}, got '{kind}'")
+    kind = data_config.source
+    if kind not in SOURCES:
+        raise ValueError(f"data.source must be one of {sorted(SOURCES)}, got '{kind}'")
+    return SOURCES[kind](data_config, split, class_table(data_config))
+
+
+@register_source("synthetic")
+def _synthetic(data_config: Any, split: str, table: ClassTable) -> SyntheticSource:
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"synthetic scenes have splits train/val/test, not '{split}'")
+    count = int(data_config.synthetic_count)
+    if split != "train":
+        count = max(1, count // 4)
+    return SyntheticSource(count, tuple(data_config.synthetic_size),
+                           seed=int(data_config.synthetic_seed), split=split, table=table)
+
+
+@register_source("camvid")
+def _camvid(data_config: Any, split: str, table: ClassTable) -> FolderSource:
+    return camvid_source(data_config.root, split_name(data_config, split), table)
+
+
+@register_source("folder")
+def _folder(data_config: Any, split: str, table: ClassTable) -> FolderSource:
+    return folder_source(
+        data_config.root, split_name(data_config, split), table,
+        image_dir=data_config.image_dir, mask_dir=data_config.mask_dir,
+        list_file=data_config.list_file, mask_format=data_config.mask_format,
+        id_map=parse_id_map(data_config.id_map, len(table)))
 
 
 def __getattr__(name: str):

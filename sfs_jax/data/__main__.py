@@ -107,7 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         path = preview(args.out, args.num, _ints(args.size), args.seed)
         print(f"wrote {path}")
         return 0
-    from sfs_jax.data.bench import run
+    from sfs_jax.benchmarks.data_loader import run
 
     rows = run(config.data, _ints(args.workers), args.steps, args.warmup,
                plain=not args.no_plain)

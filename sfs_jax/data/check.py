@@ -57,24 +57,24 @@ def scan(data_config: Any, split: str, limit: int = 0) -> Report:
     from sfs_jax.data import build_source, class_table, split_name
     from sfs_jax.data.sources import camvid_id_map, parse_id_map
 
-    kind = data_config.get("source", "synthetic")
+    kind = data_config.source
     table = class_table(data_config)
     report = Report(kind, split, table, pixels=np.zeros(len(table) + 1, np.int64))
     if kind == "synthetic":
         source = build_source(data_config, split)
     else:
-        name, root = split_name(data_config, split), data_config.get("root", "")
+        name, root = split_name(data_config, split), data_config.root
         try:
             if kind == "camvid":
                 pairs, problems = camvid_pairs(root, name)
                 id_map, fmt = camvid_id_map(), "index"
             elif kind == "folder":
                 pairs, problems = folder_pairs(
-                    root, name, image_dir=data_config.get("image_dir", "images"),
-                    mask_dir=data_config.get("mask_dir", "masks"),
-                    list_file=data_config.get("list_file", ""))
-                fmt = data_config.get("mask_format", "index")
-                id_map = parse_id_map(data_config.get("id_map", ""), len(table))
+                    root, name, image_dir=data_config.image_dir,
+                    mask_dir=data_config.mask_dir,
+                    list_file=data_config.list_file)
+                fmt = data_config.mask_format
+                id_map = parse_id_map(data_config.id_map, len(table))
             else:
                 raise ValueError(f"data.source must be synthetic|folder|camvid, got '{kind}'")
         except ValueError as e:

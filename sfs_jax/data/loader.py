@@ -224,9 +224,9 @@ def make_train_loader(data_config: Any, seed: int, *, num_steps: int, process_in
         source, seed=seed, global_batch=int(batch_size or data_config.batch_size),
         num_steps=num_steps, augment_cfg=AugmentConfig.from_data_config(data_config),
         process_index=process_index, process_count=process_count,
-        num_workers=int(data_config.get("num_workers", 0)),
-        prefetch=int(data_config.get("prefetch", 2)),
-        read_threads=int(data_config.get("read_threads", 1)))
+        num_workers=int(data_config.num_workers),
+        prefetch=int(data_config.prefetch),
+        read_threads=int(data_config.read_threads))
 
 
 def eval_batches(data_config: Any, split: str, *, process_index: int = 0, process_count: int = 1,
@@ -244,7 +244,7 @@ def eval_batches(data_config: Any, split: str, *, process_index: int = 0, proces
     from sfs_jax.data import build_source
 
     source = source if source is not None else build_source(data_config, split)
-    size = tuple(int(v) for v in (data_config.get("eval_size", ()) or ()))
+    size = tuple(int(v) for v in (data_config.eval_size or ()))
     if size and len(size) != 2:
         raise ValueError(f"data.eval_size must be () or (h, w), got {size}")
     fixed = bool(size) or getattr(source, "image_size", None) is not None

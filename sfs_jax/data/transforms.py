@@ -112,7 +112,7 @@ class AugmentConfig:
         scale = tuple(float(v) for v in data_config.scale_range)
         if len(scale) != 2 or not 0 < scale[0] <= scale[1]:
             raise ValueError(f"data.scale_range must be (a, b) with 0 < a <= b, got {scale}")
-        resize_to = tuple(int(v) for v in data_config.get("train_resize", ()) or ())
+        resize_to = tuple(int(v) for v in data_config.train_resize or ())
         if resize_to and len(resize_to) != 2:
             raise ValueError(f"data.train_resize must be () or (h, w), got {resize_to}")
         return cls(crop, scale, float(data_config.flip), float(data_config.color_jitter),

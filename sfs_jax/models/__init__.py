@@ -26,7 +26,6 @@ H×W (plus the upsampled auxiliary logits when ``train=True``).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -34,11 +33,12 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sfs_jax.models.dcrm import DCRM, FILTERS, UPSAMPLES
-from sfs_jax.models.layers import Dtype, normalize_images, resize
+from sfs_jax.models.dcrm import DCRM, PLACEMENTS, DCRMConfig, parse_dcrm
+from sfs_jax.models.layers import Dtype, dtype_from_name, normalize_images, resize
 
 MODELS: dict[str, Callable[..., nn.Module]] = {}
-PLACEMENTS = ("output", "head")
+__all__ = ["DCRM", "MODELS", "PLACEMENTS", "DCRMConfig", "SegmentationModel", "create",
+           "create_from_config", "model_names", "parse_dcrm", "register"]
 
 
 def register(name: str) -> Callable[[Callable[..., nn.Module]], Callable[..., nn.Module]]:
@@ -51,65 +51,6 @@ def register(name: str) -> Callable[[Callable[..., nn.Module]], Callable[..., nn
         return factory
 
     return add
-
-
-@dataclasses.dataclass(frozen=True)
-class DCRMConfig:
-    """DCRM hyper-parameters (see :class:`~sfs_jax.models.dcrm.DCRM`); validated on construction."""
-
-    filter: str = "dynamic"
-    asn: bool = True
-    pool: int = 20
-    upsample: str = "bilinear"
-    hidden: tuple[int, ...] = (32,)
-
-    def __post_init__(self) -> None:
-        if self.filter not in FILTERS:
-            raise ValueError(f"model.dcrm.filter must be one of {FILTERS}, got '{self.filter}'")
-        if self.upsample not in UPSAMPLES:
-            raise ValueError(
-                f"model.dcrm.upsample must be one of {UPSAMPLES}, got '{self.upsample}'")
-        if isinstance(self.pool, bool) or not isinstance(self.pool, int) or self.pool < 1:
-            raise ValueError(f"model.dcrm.pool must be a positive int, got {self.pool!r}")
-        hidden = tuple(self.hidden)
-        if not all(isinstance(h, int) and h > 0 for h in hidden):
-            raise ValueError(f"model.dcrm.hidden must be positive ints, got {self.hidden!r}")
-        object.__setattr__(self, "hidden", hidden)
-
-
-_DCRM_KEYS = {f.name for f in dataclasses.fields(DCRMConfig)} | {"enabled", "placement"}
-
-
-def parse_dcrm(dcrm: Mapping[str, Any] | DCRMConfig | None) -> tuple[DCRMConfig | None, str]:
-    """``None`` / a mapping of ``config.model.dcrm``'s keys / a DCRMConfig → (config, placement).
-
-    ``enabled=False`` gives ``(None, placement)``; an unknown key is a ``ValueError`` naming it.
-    """
-    if dcrm is None:
-        return None, "output"
-    if isinstance(dcrm, DCRMConfig):
-        return dcrm, "output"
-    values = dict(dcrm.items())
-    unknown = sorted(set(values) - _DCRM_KEYS)
-    if unknown:
-        raise ValueError(f"unknown model.dcrm key(s) {unknown} (known: {sorted(_DCRM_KEYS)})")
-    placement = values.pop("placement", "output")
-    if placement not in PLACEMENTS:
-        raise ValueError(f"model.dcrm.placement must be one of {PLACEMENTS}, got '{placement}'")
-    if not values.pop("enabled", True):
-        return None, placement
-    if "hidden" in values:
-        values["hidden"] = tuple(values["hidden"])
-    return DCRMConfig(**values), placement
-
-
-def _as_dtype(dtype: Dtype | str) -> Any:
-    if isinstance(dtype, str):
-        names = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
-        if dtype not in names:
-            raise ValueError(f"unknown dtype '{dtype}' (known: {sorted(names)})")
-        return names[dtype]
-    return dtype
 
 
 class SegmentationModel(nn.Module):
@@ -157,7 +98,7 @@ def create(name: str, num_classes: int, *, dcrm: Mapping[str, Any] | DCRMConfig 
     """Build the registered network ``name`` wrapped in a :class:`SegmentationModel`."""
     if name not in MODELS:
         raise ValueError(f"unknown model '{name}' (known: {', '.join(sorted(MODELS))})")
-    dtype = _as_dtype(dtype)
+    dtype = dtype_from_name(dtype)
     dcrm_config, placement = parse_dcrm(dcrm)
     net = MODELS[name](num_classes=num_classes, backbone=backbone, width=width,
                        axis_name=axis_name, dtype=dtype)
@@ -172,10 +113,9 @@ def create_from_config(model_config: Any, num_classes: int, axis_name: str | Non
     ``model.pretrained`` is not read here: weights enter after ``init`` via
     :func:`sfs_jax.models.weights.apply_pretrained`.
     """
-    dcrm = model_config.get("dcrm", None)
-    return create(model_config.name, num_classes, dcrm=dcrm,
-                  backbone=model_config.get("backbone", "resnet18"),
-                  width=int(model_config.get("width", 128)), axis_name=axis_name, dtype=dtype)
+    return create(model_config.name, num_classes, dcrm=model_config.dcrm,
+                  backbone=model_config.backbone, width=int(model_config.width),
+                  axis_name=axis_name, dtype=dtype)
 
 
 def model_names() -> Sequence[str]:

@@ -24,7 +24,9 @@ stride 8. ``python -m sfs_jax.models --summary`` prints the compiled footprint o
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -34,6 +36,57 @@ from sfs_jax.models.layers import ConvBNReLU, Dtype, resize
 
 FILTERS = ("dynamic", "static")
 UPSAMPLES = ("bilinear", "nearest")
+PLACEMENTS = ("output", "head")
+
+
+@dataclasses.dataclass(frozen=True)
+class DCRMConfig:
+    """DCRM hyper-parameters (see :class:`~sfs_jax.models.dcrm.DCRM`); validated on construction."""
+
+    filter: str = "dynamic"
+    asn: bool = True
+    pool: int = 20
+    upsample: str = "bilinear"
+    hidden: tuple[int, ...] = (32,)
+
+    def __post_init__(self) -> None:
+        if self.filter not in FILTERS:
+            raise ValueError(f"model.dcrm.filter must be one of {FILTERS}, got '{self.filter}'")
+        if self.upsample not in UPSAMPLES:
+            raise ValueError(
+                f"model.dcrm.upsample must be one of {UPSAMPLES}, got '{self.upsample}'")
+        if isinstance(self.pool, bool) or not isinstance(self.pool, int) or self.pool < 1:
+            raise ValueError(f"model.dcrm.pool must be a positive int, got {self.pool!r}")
+        hidden = tuple(self.hidden)
+        if not all(isinstance(h, int) and h > 0 for h in hidden):
+            raise ValueError(f"model.dcrm.hidden must be positive ints, got {self.hidden!r}")
+        object.__setattr__(self, "hidden", hidden)
+
+
+_DCRM_KEYS = {f.name for f in dataclasses.fields(DCRMConfig)} | {"enabled", "placement"}
+
+
+def parse_dcrm(dcrm: Mapping[str, Any] | DCRMConfig | None) -> tuple[DCRMConfig | None, str]:
+    """``None`` / a mapping of ``config.model.dcrm``'s keys / a DCRMConfig → (config, placement).
+
+    ``enabled=False`` gives ``(None, placement)``; an unknown key is a ``ValueError`` naming it.
+    """
+    if dcrm is None:
+        return None, "output"
+    if isinstance(dcrm, DCRMConfig):
+        return dcrm, "output"
+    values = dict(dcrm.items())
+    unknown = sorted(set(values) - _DCRM_KEYS)
+    if unknown:
+        raise ValueError(f"unknown model.dcrm key(s) {unknown} (known: {sorted(_DCRM_KEYS)})")
+    placement = values.pop("placement", "output")
+    if placement not in PLACEMENTS:
+        raise ValueError(f"model.dcrm.placement must be one of {PLACEMENTS}, got '{placement}'")
+    if not values.pop("enabled", True):
+        return None, placement
+    if "hidden" in values:
+        values["hidden"] = tuple(values["hidden"])
+    return DCRMConfig(**values), placement
 
 
 def pudf_pool(z: jax.Array, pool: int, upsample: str = "bilinear") -> jax.Array:
@@ -104,8 +157,7 @@ class DCRM(nn.Module):
         c = self.num_classes
         if z.shape[-1] != c:
             raise ValueError(f"DCRM expects {c} classes in the last axis, got shape {z.shape}")
-        if self.filter not in FILTERS:
-            raise ValueError(f"DCRM filter must be one of {FILTERS}, got '{self.filter}'")
+        DCRMConfig(self.filter, self.asn, self.pool, self.upsample, tuple(self.hidden))  # checks
         x = z.astype(self.dtype)
         p = pudf_pool(x, int(self.pool), self.upsample)
         if self.filter == "dynamic":

@@ -15,6 +15,17 @@ import jax
 import jax.numpy as jnp
 
 Dtype = Any
+DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+
+
+def dtype_from_name(dtype: Dtype | str, key: str = "dtype") -> Any:
+    """A dtype name (``float32``, ``bfloat16``, ``float16``) as a JAX dtype; dtypes pass through;
+    an unknown name is an error naming ``key``."""
+    if not isinstance(dtype, str):
+        return dtype
+    if dtype not in DTYPES:
+        raise ValueError(f"config key '{key}' must be one of {', '.join(DTYPES)}, got '{dtype}'")
+    return DTYPES[dtype]
 
 # ImageNet statistics, as torchvision's pretrained ResNets expect them (RGB, 0..255 scale).
 IMAGENET_MEAN = (0.485 * 255.0, 0.456 * 255.0, 0.406 * 255.0)

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from sfs_jax.models import SegmentationModel, create
-from sfs_jax.models.dcrm import DCRM
+from sfs_jax.models.dcrm import DCRM, parse_dcrm
 from sfs_jax.models.layers import normalize_images
 
 
@@ -62,8 +62,6 @@ def dcrm_cost(num_classes: int, shape: Sequence[int], dcrm: Any = None,
     ``temp_bytes`` is XLA's scratch allocation for the whole forward (its peak working set beyond
     the arguments and the output).
     """
-    from sfs_jax.models import parse_dcrm
-
     cfg, _ = parse_dcrm({} if dcrm is None else dcrm)
     module = DCRM(num_classes, filter=cfg.filter, asn=cfg.asn, pool=cfg.pool,
                   upsample=cfg.upsample, hidden=cfg.hidden, dtype=dtype)

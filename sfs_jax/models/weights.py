@@ -232,5 +232,5 @@ def apply_pretrained(variables: Mapping[str, Any], model_config: Any) -> Mapping
     path = model_config.get("pretrained", "") if hasattr(model_config, "get") else ""
     if not path:
         return variables
-    depth = resnet_depth(model_config.get("backbone", "resnet18"))
+    depth = resnet_depth(model_config.backbone)
     return load_backbone_weights(variables, path, None, depth)

@@ -1,4 +1,4 @@
-"""How much of a train step OHEM costs: ``python -m sfs_jax.bench_losses [--model bisenet]``.
+"""How much of a train step OHEM costs: ``python -m sfs_jax.benchmarks.losses [--model bisenet]``.
 
 Times value-and-gradient of the losses on BiSeNet-size logits (default 8×96×128×11) in both OHEM
 regimes (most pixels hard; fewer hard pixels than n_min, where the n_min-th largest loss must be
@@ -23,7 +23,7 @@ import numpy as np
 
 from sfs_jax.config import base_config
 from sfs_jax.losses import _pixel_losses, cross_entropy, ohem_cross_entropy
-from sfs_jax.metrics import time_fn
+from sfs_jax.timing import time_fn
 
 CLOCKS = {"wall": time.perf_counter, "cpu": time.process_time}
 

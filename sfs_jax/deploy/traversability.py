@@ -32,7 +32,7 @@ LEVELS = ("not_traversable", "caution", "traversable")  # index = map value
 COLORS = np.array([(220, 40, 40), (250, 180, 0), (40, 180, 70)], np.uint8)
 UNKNOWN_COLOR = (64, 64, 64)
 
-DEFAULT_POLICY_FILE = Path(__file__).resolve().parents[1] / "configs" / "traversability.yaml"
+DEFAULT_POLICY_FILE = Path(__file__).resolve().parents[2] / "configs" / "traversability.yaml"
 # The same policy as configs/traversability.yaml (a test keeps the two equal), so an installed
 # package without the configs/ folder still has its default.
 _BUILTIN_DEFAULT = {

@@ -19,8 +19,8 @@ Why it is built this way:
   ``h × w`` (bilinear, rounded back to uint8 like a camera frame) and resizes the answer to the
   input size: class ids with nearest-neighbour (half-pixel centres), scores bilinearly.
 * **The same API over an exported artefact.** ``Predictor.from_export(path)`` runs a serialised
-  ``jax.export`` module (see :mod:`sfs_jax.export`) without the model code; inputs of any size are
-  resized to the size it was exported at.
+  ``jax.export`` module (:mod:`sfs_jax.deploy.export`) without the model code; inputs of any size
+  are resized to the size it was exported at.
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sfs_jax import traversability as trav
 from sfs_jax.classes import ClassTable
+from sfs_jax.deploy import traversability as trav
 
 COLORS = ("rgb", "bgr")
 Size = tuple[int, int]
@@ -86,7 +86,7 @@ class Predictor:
     ``Predictor(model, variables, class_table)`` wraps a Flax model and its
     ``{'params', 'batch_stats'}``; ``resize_to`` is the default network resolution (``None``:
     run at the input's own size); ``policy`` the traversability policy (see
-    :mod:`sfs_jax.traversability`; ``None``: the default policy for this class table).
+    :mod:`sfs_jax.deploy.traversability`; ``None``: the default policy for this class table).
     """
 
     def __init__(self, model: Any, variables: Any, class_table: ClassTable, *,
@@ -119,9 +119,9 @@ class Predictor:
         ``'config'`` uses the resolution the run evaluated at (``data.eval_size``, else
         ``data.train_resize``, else none), or give ``(h, w)`` / ``None``.
         """
-        from sfs_jax import train  # the training stack is only needed here
+        from sfs_jax import run as run_lib  # building a run is only needed here
 
-        run = train.load_run(workdir, checkpoint=str(checkpoint))
+        run = run_lib.load_run(workdir, checkpoint=str(checkpoint))
         state = run.engine.get_state(run.state)
         variables = {"params": state.params, "batch_stats": state.batch_stats}
         if resize_to == "config":
@@ -135,10 +135,10 @@ class Predictor:
     @classmethod
     def from_export(cls, path: str | Path, *, policy: Any = None) -> Predictor:
         """A serialised ``jax.export`` artefact and its JSON sidecar (``<path>.json``), as
-        written by :func:`sfs_jax.export.export_stablehlo`; needs no model code."""
-        from sfs_jax import export as export_lib
+        written by :func:`sfs_jax.deploy.artifact.export_stablehlo`; needs no model code."""
+        from sfs_jax.deploy import artifact
 
-        exported, meta = export_lib.load_stablehlo(path)
+        exported, meta = artifact.load_stablehlo(path)
         table = ClassTable.from_dict(meta["classes"], source=f"{path}.json")
         size = (int(meta["input_shape"][1]), int(meta["input_shape"][2]))
 
@@ -249,7 +249,7 @@ class Predictor:
         return self._lut[np.where(inside, ids, 255).astype(np.intp)]
 
     def summarize(self, ids: Any, bands: int = 8, lower_fraction: float = 0.5) -> dict[str, Any]:
-        """:func:`sfs_jax.traversability.summarize` of one frame's class ids."""
+        """:func:`sfs_jax.deploy.traversability.summarize` of one frame's class ids."""
         return trav.summarize(self.traversability(ids), bands=bands,
                               lower_fraction=lower_fraction)
 

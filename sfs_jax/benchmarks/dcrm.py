@@ -1,4 +1,4 @@
-"""Where DCRM's time goes: ``python -m sfs_jax.bench_dcrm [--height 640 --width 1280]``.
+"""Where DCRM's time goes: ``python -m sfs_jax.benchmarks.dcrm [--height 640 --width 1280]``.
 
 At the paper's placement DCRM runs on full-resolution scores, and its cost there decides whether
 the ≤ 3 % overhead target is reachable at all. This times each part of the module on random
@@ -20,8 +20,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from sfs_jax.metrics import time_fn
 from sfs_jax.models import dcrm
+from sfs_jax.timing import time_fn
 
 
 def _conv3x3(z: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -85,7 +85,7 @@ def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m sfs_jax.bench_dcrm",
+    p = argparse.ArgumentParser(prog="python -m sfs_jax.benchmarks.dcrm",
                                 description=__doc__.split("\n")[0])
     p.add_argument("--height", type=int, default=640)
     p.add_argument("--width", type=int, default=1280)

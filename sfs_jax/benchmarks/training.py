@@ -1,0 +1,120 @@
+"""Training-side benchmarks: the input pipeline against the step (``--what loader``) and
+several seeds in one program against sequential runs (``--what seeds``); both are reached
+through ``python -m sfs_jax.benchmark``."""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import statistics
+import time
+from typing import Any
+
+import jax
+import ml_collections
+
+from sfs_jax import config as config_lib
+
+
+def benchmark_loader(config: ml_collections.ConfigDict, args: argparse.Namespace
+                     ) -> dict[str, Any]:
+    """Loader batches/s vs training steps/s at the config's batch size and crop."""
+    from sfs_jax import data as data_lib
+    from sfs_jax import run as run_lib
+
+    n = args.warmup + args.runs
+    loader = data_lib.make_train_loader(config.data, config.seed, num_steps=n)
+    iterator = iter(loader)
+    batches = [next(iterator) for _ in range(args.warmup)]
+    start = time.perf_counter()
+    for _ in range(args.runs):
+        batches.append(next(iterator))
+    loader_s = (time.perf_counter() - start) / args.runs
+
+    run = run_lib.build_run(config)
+    state, rng = run.state, jax.random.key(0)
+    placed = [run.engine.put_batch(b) for b in batches]
+    step_times = []
+    for i, batch in enumerate(placed):
+        t = time.perf_counter()
+        state, metrics = run.engine.train_step(state, batch, jax.random.fold_in(rng, i))
+        jax.block_until_ready(metrics)
+        if i >= args.warmup:
+            step_times.append(time.perf_counter() - t)
+    step_s = statistics.median(step_times)
+    bs = int(config.data.batch_size)
+    return {"what": "loader", "model": config.model.name, "batch": bs,
+            "height": int(config.data.crop[0]), "width": int(config.data.crop[1]),
+            "loader_batches_per_s": 1.0 / loader_s, "loader_images_per_s": bs / loader_s,
+            "step_per_s": 1.0 / step_s, "step_images_per_s": bs / step_s,
+            "loader_to_step_ratio": step_s / loader_s, "num_workers": int(config.data.num_workers),
+            "latency_ms": 1e3 * step_s, "fps": bs / step_s, "runs": args.runs}
+
+
+def benchmark_seeds(config: ml_collections.ConfigDict, args: argparse.Namespace
+                    ) -> dict[str, Any]:
+    """One vmapped step of S seeds vs S single-seed steps, on the config's batch and crop."""
+    from sfs_jax import data as data_lib
+    from sfs_jax import run as run_lib
+    from sfs_jax import seeds as seeds_lib
+
+    num_seeds = args.seeds
+    iterator = iter(data_lib.make_train_loader(config.data, config.seed, num_steps=num_seeds))
+    batches = [next(iterator) for _ in range(num_seeds)]
+    single = run_lib.build_run(config)
+    one_batches = [single.engine.put_batch(b) for b in batches]
+    states = {"single": single.state}
+    key = jax.random.key(args.seed)
+    keys = jax.random.split(key, num_seeds)
+    together = {}
+    for batching in seeds_lib.SEED_BATCHING:
+        cfg = config_lib.apply_overrides(config, {"train.seed_batching": batching})
+        run = run_lib.build_run(cfg, seeds=[config.seed + k for k in range(num_seeds)])
+        together[batching] = (run.engine, run.engine.put_batches(batches))
+        states[batching] = run.state
+
+    def run_single() -> float:  # S steps: the work S sequential runs do per step
+        start = time.perf_counter()
+        for k in range(num_seeds):
+            states["single"], m = single.engine.train_step(states["single"], one_batches[k],
+                                                           keys[k])
+        jax.block_until_ready(m)
+        return time.perf_counter() - start
+
+    def run_together(batching: str) -> float:
+        engine, stacked = together[batching]
+        start = time.perf_counter()
+        states[batching], m = engine.train_step(states[batching], stacked, keys)
+        jax.block_until_ready(m)
+        return time.perf_counter() - start
+
+    candidates = {"single": run_single, **{b: functools.partial(run_together, b)
+                                           for b in seeds_lib.SEED_BATCHING}}
+    times: dict[str, list[float]] = {name: [] for name in candidates}
+    names = list(candidates)
+    for r in range(args.warmup + args.runs):
+        shift = r % len(names)
+        for name in names[shift:] + names[:shift]:
+            t = candidates[name]()
+            if r >= args.warmup:
+                times[name].append(t)
+    seconds = {name: statistics.median(ts) for name, ts in times.items()}
+    bs = int(config.data.batch_size)
+    images = num_seeds * bs
+    result: dict[str, Any] = {
+        "what": "seeds", "model": config.model.name, "seeds": num_seeds, "batch": bs,
+        "height": int(config.data.crop[0]), "width": int(config.data.crop[1]),
+        "sequential_ms_per_step": 1e3 * seconds["single"],
+        "sequential_images_per_s": images / seconds["single"]}
+    for b in seeds_lib.SEED_BATCHING:
+        result[f"{b}_ms_per_step"] = 1e3 * seconds[b]
+        result[f"{b}_images_per_s"] = images / seconds[b]
+        result[f"{b}_speedup"] = seconds["single"] / seconds[b]
+    best = min(seeds_lib.SEED_BATCHING, key=seconds.__getitem__)
+    result.update(best_batching=best, latency_ms=1e3 * seconds[best], fps=images / seconds[best],
+                  runs=args.runs, device={"platform": jax.devices()[0].platform,
+                                          "count": jax.device_count()})
+    return result
+
+
+# ----------------------------------------------------------------------------- output

@@ -1,0 +1,268 @@
+"""Running a sweep: validate every run, train the unfinished ones (in this process or in a
+subprocess each), record failures, evaluate extra splits, aggregate."""
+
+from __future__ import annotations
+
+import dataclasses
+import gc
+import os
+import subprocess
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import ml_collections
+
+from sfs_jax import config as config_lib
+from sfs_jax import files
+from sfs_jax.studies import aggregate as aggregate_lib
+from sfs_jax.studies.record import SweepRecord, config_diff, now, run_state
+from sfs_jax.studies.spec import (
+    RunSpec,
+    Sweep,
+    SweepError,
+    build_configs,
+    expand,
+    parse_set,
+)
+
+RunFn = Callable[[ml_collections.ConfigDict, Path], Any]
+
+
+def _default_run_fn() -> RunFn:
+    from sfs_jax.training import train  # lazily: jax, data and models load only when training
+
+    return train.run
+
+
+def _write_config_file(workdir: Path, config: ml_collections.ConfigDict) -> Path:
+    """A config file holding the run's resolved config, for ``python -m sfs_jax.train``."""
+    text = (
+        '"""Written by sfs_jax.sweep: the resolved config of this run."""\n\n'
+        "from sfs_jax.config import from_json\n\n"
+        f"CONFIG = {config_lib.to_json(config)!r}\n\n\n"
+        "def get_config():\n    return from_json(CONFIG)\n"
+    )
+    return files.write_text_atomic(workdir / "sweep_config.py", text)
+
+
+def run_in_subprocess(config: ml_collections.ConfigDict, workdir: Path) -> None:
+    """Train in a fresh ``python -m sfs_jax.train`` process, its output appended to train.log."""
+    path = _write_config_file(workdir, config)
+    cmd = [sys.executable, "-m", "sfs_jax.train", "--config", str(path), "--workdir", str(workdir)]
+    log_path = workdir / "train.log"
+    with open(log_path, "a") as log:
+        log.write(f"\n$ {' '.join(cmd)}  # {now()}\n")
+        log.flush()
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:
+            rc = proc.wait()
+        except BaseException:
+            proc.terminate()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            raise
+    if rc != 0:
+        tail = "".join(log_path.read_text().splitlines(keepends=True)[-40:])
+        raise RuntimeError(f"python -m sfs_jax.train exited with status {rc}; "
+                           f"end of {log_path}:\n{tail}")
+
+
+@dataclasses.dataclass
+class SweepResult:
+    sweep_dir: Path
+    runs: list[RunSpec]
+    states: dict[str, str]  # name → done | failed | skipped-by-filter ...
+    ran: list[str]
+    failed: list[str]
+    eval_failed: list[str] = dataclasses.field(default_factory=list)  # "name: split"
+
+    @property
+    def ok(self) -> bool:
+        return not (self.failed or self.eval_failed)
+
+
+def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
+              set_overrides: Mapping[str, Any] | Iterable[str] = (),
+              only: str | None = None, run_fn: RunFn | None = None, use_subprocess: bool = False,
+              base: str | Path | None = None, dry_run: bool = False, progress: bool = True,
+              aggregate: bool = True, check_values: bool | None = None,
+              eval_splits: Sequence[str] = ()) -> SweepResult:
+    """Validate every run, then train the unfinished ones in order (see the module docstring).
+
+    ``run_fn(config, workdir)`` trains one run (default :func:`sfs_jax.training.train.run`); it
+    must leave ``eval.json`` in ``workdir``. ``KeyboardInterrupt`` / ``SystemExit`` stop the sweep
+    (the run is left resumable); any other exception marks that run failed and the sweep goes on.
+    ``check_values`` runs :func:`preflight` on every config first (default: when training for real,
+    i.e. without an injected ``run_fn``). Each of ``eval_splits`` (e.g. ``["test"]``) evaluates
+    every finished run's best-on-validation checkpoint on that split into ``eval_<split>.json``
+    (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``.
+    """
+    sweep_dir = Path(sweep_dir)
+    if not isinstance(set_overrides, Mapping):
+        set_overrides = parse_set(set_overrides)
+    runs, configs = _checked_runs(sweep, set_overrides, base,
+                                  check_values if check_values is not None else run_fn is None)
+    selected = [r for r in runs if only is None or only in r.name]
+    if only is not None and not selected:
+        raise SweepError(f"--only '{only}' matches none of the {len(runs)} runs")
+    mismatched = [f"{r.name} ({'; '.join(d)})" for r in selected
+                  if (d := config_diff(sweep_dir / r.name, configs[r.name]))]
+    if mismatched:
+        raise SweepError(f"{sweep_dir} holds runs made with a different config: "
+                         f"{', '.join(mismatched)}; use another --workdir")
+    states = {r.name: run_state(sweep_dir / r.name) for r in runs}
+    if dry_run:
+        return SweepResult(sweep_dir, runs, states, ran=[], failed=[])
+
+    base_text = str(base if base is not None else
+                    sweep.base if not isinstance(sweep.base, ml_collections.ConfigDict)
+                    else "<ConfigDict>")
+    record = SweepRecord(sweep_dir / "sweep.json", sweep, runs, base_text, set_overrides)
+    record.save()
+    if run_fn is None:
+        run_fn = run_in_subprocess if use_subprocess else _default_run_fn()
+    todo = [r for r in selected if states[r.name] != "done"]
+    ran, failed = [], []
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(selected), initial=len(selected) - len(todo), desc=sweep.name,
+               unit="run", disable=not progress, dynamic_ncols=True, position=0)
+    try:
+        for run in todo:
+            bar.set_postfix_str(run.name)
+            error = _train_one(record, run, configs[run.name], sweep_dir / run.name, run_fn)
+            (failed if error else ran).append(run.name)
+            if error:
+                bar.write(f"run {run.name} failed: {error}")
+            states[run.name] = record._by_name[run.name]["state"]
+            bar.update(1)
+    finally:
+        bar.close()
+    eval_failed = []
+    for split in eval_splits:
+        eval_failed += [f"{name}: {split}" for name in evaluate_runs(
+            sweep_dir, [r for r in selected if states[r.name] == "done"], split,
+            progress=progress)]
+    if aggregate:
+        _aggregate(sweep_dir, eval_splits)
+    return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed)
+
+
+def _checked_runs(sweep: Sweep, set_overrides: Mapping[str, Any], base: str | Path | None,
+                  check_values: bool) -> tuple[list[RunSpec], dict[str, Any]]:
+    """Every run and its config, all validated before anything trains."""
+    runs = expand(sweep, set_overrides)
+    try:
+        config_lib.apply_overrides(config_lib.base_config(), set_overrides)
+    except KeyError as e:
+        raise SweepError(f"--set: {e.args[0]}") from None
+    configs = build_configs(sweep, runs, base)
+    if check_values:
+        for run in runs:
+            try:
+                preflight(configs[run.name])
+            except ValueError as e:
+                raise SweepError(f"{sweep.source}: run '{run.name}': {e}") from None
+    return runs, configs
+
+
+def _train_one(record: SweepRecord, run: RunSpec, config: ml_collections.ConfigDict,
+               workdir: Path, run_fn: RunFn) -> str | None:
+    """Train one run and record it; returns the error text of a failed run (None when done).
+    ``KeyboardInterrupt`` / ``SystemExit`` are recorded and re-raised."""
+    workdir.mkdir(parents=True, exist_ok=True)
+    (workdir / "error.json").unlink(missing_ok=True)
+    start = time.time()
+    record.update(run.name, state="running", started=now(), error=None, finished=None)
+    try:
+        run_fn(config, workdir)
+        if not (workdir / "eval.json").is_file():
+            raise RuntimeError(f"the run returned without writing {workdir / 'eval.json'}")
+    except (KeyboardInterrupt, SystemExit):
+        record.update(run.name, state="interrupted", seconds=round(time.time() - start, 1))
+        raise
+    except Exception as e:  # noqa: BLE001 - a failed run must not stop the sweep
+        tb = traceback.format_exc()
+        files.write_json_atomic(workdir / "error.json", {
+            "run": run.name, "error": f"{type(e).__name__}: {e}", "traceback": tb,
+            "time": now()})
+        record.update(run.name, state="failed", error=tb, finished=now(),
+                      seconds=round(time.time() - start, 1))
+        return f"{type(e).__name__}: {e}"
+    else:
+        record.update(run.name, state="done", finished=now(),
+                      seconds=round(time.time() - start, 1))
+        return None
+    finally:
+        _release_memory()
+
+
+def _aggregate(sweep_dir: Path, eval_splits: Sequence[str]) -> None:
+    for split in (None, *eval_splits):
+        try:
+            aggregate_lib.aggregate(sweep_dir, split=split)
+        except Exception as e:  # noqa: BLE001 - the runs are safe; only the summary is missing
+            print(f"warning: aggregation of {sweep_dir} ({split or 'eval.json'}) failed: "
+                  f"{type(e).__name__}: {e}", file=sys.stderr)
+
+
+def evaluate_runs(sweep_dir: Path, runs: Sequence[RunSpec], split: str, *,
+                  progress: bool = True) -> list[str]:
+    """``eval_<split>.json`` (best checkpoint by validation mIoU) for every run lacking it; returns
+    the names of the runs whose evaluation failed (each reported, none stops the others)."""
+    from tqdm import tqdm
+
+    from sfs_jax.training import evaluate
+
+    failed = []
+    todo = [r for r in runs if not (sweep_dir / r.name / f"eval_{split}.json").is_file()]
+    for run in tqdm(todo, desc=f"evaluate {split}", unit="run", disable=not progress or not todo,
+                    dynamic_ncols=True):
+        workdir = sweep_dir / run.name
+        try:
+            evaluate.evaluate_workdir(workdir, split=split, checkpoint="best",
+                                      out=workdir / f"eval_{split}.json", progress=False)
+        except Exception as e:  # noqa: BLE001 - one failed evaluation must not stop the others
+            print(f"evaluation of {run.name} on '{split}' failed: {type(e).__name__}: {e}",
+                  file=sys.stderr)
+            failed.append(run.name)
+        finally:
+            _release_memory()
+    return failed
+
+
+def preflight(config: ml_collections.ConfigDict) -> None:
+    """Cheap checks of values a run would otherwise reject only after the runs before it trained:
+    the network is registered, the DCRM settings parse, the schedule is valid (warm-up < steps)."""
+    from sfs_jax import models, optim
+
+    if config.model.name not in models.MODELS:
+        raise ValueError(f"config key 'model.name': unknown model '{config.model.name}' "
+                         f"(known: {', '.join(models.model_names())})")
+    models.parse_dcrm(config.model.dcrm)
+    optim.lr_schedule(config.train)
+
+
+def _release_memory() -> None:
+    """Drop what a finished in-process run left behind (its executables, unreachable buffers)."""
+    if "jax" in sys.modules:
+        sys.modules["jax"].clear_caches()
+    gc.collect()
+
+
+def use_compilation_cache(sweep_dir: Path) -> str:
+    """Turn on JAX's persistent compilation cache (``JAX_COMPILATION_CACHE_DIR`` if set, else
+    ``SWEEP_DIR/.jax_cache``): the seeds of a row compile to the same programs, so every run after
+    the first of its shape loads them instead of compiling. Subprocess runs inherit it."""
+    import jax
+
+    cache = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(sweep_dir / ".jax_cache"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    return cache

@@ -1,0 +1,79 @@
+"""Evaluation: full-resolution, single-scale confusion matrix accumulated on the device → IoU, mIoU.
+
+``python -m sfs_jax.evaluate --workdir DIR [--split val|test] [--checkpoint best|last|STEP]`` writes
+``eval.json`` in the workdir for the run's own evaluation split (``eval.split``, which the sweeps
+read), ``eval_<split>.json`` for any other split, or ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from sfs_jax import evaluation, files
+from sfs_jax import run as run_lib
+
+
+def _parse(argv: list[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m sfs_jax.evaluate", description=__doc__)
+    p.add_argument("--workdir", required=True, help="a training workdir (holds config.json)")
+    p.add_argument("--split", default="val")
+    p.add_argument("--checkpoint", default="best", help="best | last | STEP")
+    p.add_argument("--num-images", type=int, default=0, help="0 = the whole split")
+    p.add_argument("--out", default="", help="output JSON (default: WORKDIR/eval.json for the "
+                   "run's own eval split, WORKDIR/eval_<split>.json for another split)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, e.g. data.root=/path (repeatable)")
+    return p.parse_args(argv)
+
+
+def result_name(split: str, own_split: str) -> str:
+    """``eval.json`` for the run's own evaluation split (sweeps read it), ``eval_<split>.json``
+    for another, so that evaluating on test never overwrites the run's result."""
+    return "eval.json" if split == own_split else f"eval_{split}.json"
+
+
+def evaluate_workdir(workdir: str | Path, *, split: str = "val", checkpoint: str = "best",
+                     num_images: int = 0, overrides: Sequence[str] = (),
+                     out: str | Path | None = None, progress: bool = True
+                     ) -> tuple[dict[str, Any], Path]:
+    """Evaluate a training workdir's checkpoint on ``split`` and write the summary JSON.
+
+    Returns the summary and the path written (``out``, else :func:`result_name` in the workdir).
+    """
+    workdir = Path(workdir)
+    run = run_lib.load_run(workdir, checkpoint=checkpoint, overrides=overrides)
+    summary, _ = evaluation.evaluate_split(run.engine, run.state, run.config, split,
+                                           run.class_names, num_images=num_images,
+                                           progress=progress)
+    summary["checkpoint"] = checkpoint
+    summary["step"] = int(jax.device_get(run.engine.get_state(run.state).step))
+    path = Path(out) if out else workdir / result_name(split, run.config.eval.split)
+    if jax.process_index() == 0:
+        files.write_json_atomic(path, summary)
+    return summary, path
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parse(sys.argv[1:] if argv is None else argv)
+    from sfs_jax.checkpoint import CheckpointError
+
+    try:
+        summary, out = evaluate_workdir(args.workdir, split=args.split,
+                                        checkpoint=args.checkpoint, num_images=args.num_images,
+                                        overrides=args.set, out=args.out or None)
+    except (FileNotFoundError, KeyError, ValueError, CheckpointError) as e:
+        print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
+        return 2
+    print(f"mIoU {100 * summary['miou']:.2f}% on {summary['num_images']} {args.split} images "
+          f"(checkpoint {args.checkpoint}, step {summary['step']}) → {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,315 @@
+"""Training: ``python -m sfs_jax.train [--config FILE] [--config.key=value …] [--workdir DIR]``.
+
+With no argument it trains the built-in default (BiSeNet + DCRM on synthetic SFS scenes), which
+finishes in a few minutes on a 2-core CPU. A workdir holding a checkpoint is resumed: same
+loader position, same per-step randomness, hence the same final parameters as an uninterrupted run.
+
+What a workdir holds: ``config.json``, ``metrics.jsonl`` (one JSON object per logged step), ``tb/``
+(TensorBoard events), ``checkpoints/``, ``eval.json`` and ``plots/`` (curves, predictions,
+per-class IoU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+from tqdm import tqdm
+
+from sfs_jax import checkpoint as checkpoint_lib
+from sfs_jax import cli, evaluation, files, parallel, viz
+from sfs_jax import config as config_lib
+from sfs_jax import data as data_lib
+from sfs_jax import run as run_lib
+from sfs_jax import seeds as seeds_lib
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss or the gradients stopped being finite; the last good checkpoint is kept."""
+
+
+def run(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
+    """Train (or resume) the run of ``config`` in ``workdir``; return the final evaluation.
+
+    With ``train.num_seeds = S > 1`` the S seeds train at once (vmapped) into ordinary run folders
+    ``workdir/seed=K``; the result then holds every seed's evaluation and their mean mIoU.
+    """
+    configs = run_lib.seed_configs(config)
+    if len(configs) == 1:
+        return run_many(configs, [Path(workdir)])[0]
+    workdirs = [Path(workdir) / f"seed={c.seed}" for c in configs]
+    results = run_many(configs, workdirs)
+    mious = [r["miou"] for r in results]
+    summary = {"miou": float(np.mean(mious)), "miou_std": float(np.std(mious, ddof=1)),
+               "num_images": results[0]["num_images"], "seeds": [c.seed for c in configs],
+               "runs": [str(w) for w in workdirs]}
+    if jax.process_index() == 0:
+        files.write_json_atomic(Path(workdir) / "seeds.json", summary)
+    return summary
+
+
+@dataclasses.dataclass
+class _Group:
+    """Runs trained together (one, or several seeds vmapped) and what the loop keeps for them."""
+
+    configs: list[ml_collections.ConfigDict]
+    workdirs: list[Path]
+    ckpts: list[checkpoint_lib.Checkpointer]
+    is_main: bool
+    best: list[float]
+    last_val: list[float | None]
+    writers: list[Any] = dataclasses.field(default_factory=list)
+    loaders: list[Any] = dataclasses.field(default_factory=list)
+
+    @property
+    def base(self) -> ml_collections.ConfigDict:
+        return self.configs[0]
+
+    @property
+    def vmapped(self) -> bool:
+        return len(self.configs) > 1
+
+
+def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path]) -> _Group:
+    """Check the configs (same experiment as any run already in the workdirs), then write them."""
+    for c in configs:
+        config_lib.check_keys(c)
+    base = configs[0]
+    if any(config_lib.apply_overrides(c, {"seed": base.seed}).to_dict() != base.to_dict()
+           for c in configs[1:]):
+        raise ValueError("runs trained together may differ only in 'seed'")
+    workdirs = [Path(w) for w in workdirs]
+    ckpts = [checkpoint_lib.Checkpointer(w / "checkpoints", keep=base.train.keep)
+             for w in workdirs]
+    group = _Group(list(configs), workdirs, ckpts, is_main=jax.process_index() == 0,
+                   best=[-1.0] * len(configs), last_val=[None] * len(configs))
+    if group.is_main:
+        for c, w, ck in zip(configs, workdirs, ckpts, strict=True):
+            if ck.latest_step() is not None:
+                run_lib.check_same_experiment(w, c)
+        for c, w in zip(configs, workdirs, strict=True):
+            files.write_text_atomic(w / "config.json", config_lib.to_json(c))
+    return group
+
+
+def _restore(group: _Group, r: run_lib.Run) -> tuple[Any, int]:
+    """The state to start from: the checkpoints' (with loader positions) or the fresh one."""
+    group.loaders = [data_lib.make_train_loader(c.data, c.seed, num_steps=c.train.steps,
+                                                process_index=jax.process_index(),
+                                                process_count=jax.process_count())
+                     for c in group.configs]
+    if not all(ck.latest_step() is not None for ck in group.ckpts):
+        return r.state, 0
+    state, loader_states, metas, start = run_lib.restore_group(group.ckpts, r.engine, r.state,
+                                                               group.vmapped)
+    for loader, ls in zip(group.loaders, loader_states, strict=True):
+        loader.set_state(ls)
+    group.best = [float(m.get("best_miou", -1.0)) for m in metas]
+    if group.is_main:
+        for w in group.workdirs:
+            files.truncate_jsonl(w / "metrics.jsonl", start)
+        print(f"resuming {', '.join(map(str, group.workdirs))} from step {start}")
+    return state, start
+
+
+class _Speed:
+    """Images per second between two logged steps."""
+
+    def __init__(self, step: int) -> None:
+        self.time, self.step = time.perf_counter(), step
+
+    def update(self, step: int, images_per_step: int) -> float:
+        now = time.perf_counter()
+        speed = (step - self.step) * images_per_step / max(now - self.time, 1e-9)
+        self.time, self.step = now, step
+        return speed
+
+
+def _log(group: _Group, metrics: dict, done: int, speed: float, bar: Any) -> None:
+    host = jax.device_get(metrics)
+    rows = [{k: float(np.asarray(v)[i] if group.vmapped else v) for k, v in host.items()}
+            for i in range(len(group.configs))]
+    for i, row in enumerate(rows):
+        row.update(step=done, images_per_s=speed)
+        if group.is_main:
+            files.append_jsonl(group.workdirs[i] / "metrics.jsonl", row)
+            _scalars(group.writers[i], row, done)
+    bar.set_postfix(loss=f"{rows[0]['loss']:.3f}", lr=f"{rows[0]['lr']:.2e}",
+                    img_s=f"{speed:.1f}")
+
+
+def _validate(group: _Group, r: run_lib.Run, state: Any, done: int, bar: Any) -> None:
+    summaries, _ = evaluation.evaluate_group(
+        r.engine, state, group.base, "val", r.class_names, num_seeds=len(group.configs),
+        num_images=group.base.eval.num_images)
+    for i, summary in enumerate(summaries):
+        value = float(summary["miou"])
+        group.last_val[i] = value
+        group.best[i] = max(group.best[i], value)
+        if group.is_main:
+            files.append_jsonl(group.workdirs[i] / "metrics.jsonl",
+                               {"step": done, "val_miou": value})
+            _scalars(group.writers[i], {"val_miou": value}, done)
+    bar.write(f"step {done}: val mIoU "
+              + " ".join(f"{100 * v:.2f}%" for v in group.last_val if v is not None))
+
+
+def _save(group: _Group, r: run_lib.Run, state: Any, done: int) -> None:
+    host_state = r.engine.get_state(state)
+    for i, (ck, loader) in enumerate(zip(group.ckpts, group.loaders, strict=True)):
+        last = group.last_val[i]
+        ck.save(done, seeds_lib.unstack_tree(host_state, i) if group.vmapped else host_state,
+                loader_state=loader.get_state(),
+                metrics={"miou": last if last is not None else -1.0, "best_miou": group.best[i]})
+
+
+def _due(done: int, every: int, last: bool) -> bool:
+    return last or done % every == 0
+
+
+def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int) -> Any:
+    """Steps ``start … train.steps``, logging, validating and saving on their cadences."""
+    tc, engine = group.base.train, r.engine
+    step_keys = [jax.random.fold_in(jax.random.key(c.seed), 1) for c in group.configs]
+    images_per_step = group.base.data.batch_size * len(group.configs)
+    finite = jnp.array(True)
+    bar = tqdm(total=tc.steps, initial=start, desc="train", unit="step",
+               disable=not (tc.progress and group.is_main), dynamic_ncols=True)
+    iterators = [iter(loader) for loader in group.loaders]
+    speed = _Speed(start)
+    try:
+        for step in range(start, tc.steps):
+            batches = [next(it) for it in iterators]
+            keys = [jax.random.fold_in(k, step) for k in step_keys]
+            if group.vmapped:
+                state, m = engine.train_step(state, engine.put_batches(batches), jnp.stack(keys))
+            else:
+                state, m = engine.train_step(state, engine.put_batch(batches[0]), keys[0])
+            finite = finite & jnp.all(jnp.isfinite(m["loss"]) & jnp.isfinite(m["grad_norm"]))
+            done = step + 1
+            last = done == tc.steps
+            if _due(done, tc.log_every, last):
+                _guard(finite, done, group.workdirs)
+                _log(group, m, done, speed.update(done, images_per_step), bar)
+            if _due(done, tc.eval_every, last):
+                _validate(group, r, state, done, bar)
+            if _due(done, tc.checkpoint_every, last):
+                _guard(finite, done, group.workdirs)
+                _save(group, r, state, done)
+            bar.update(1)
+    finally:
+        bar.close()
+        for ck in group.ckpts:
+            ck.wait()
+    return state
+
+
+def _final_eval(group: _Group, r: run_lib.Run, state: Any) -> list[dict]:
+    base = group.base
+    results, examples = evaluation.evaluate_group(
+        r.engine, state, base, base.eval.split, r.class_names, num_seeds=len(group.configs),
+        num_images=base.eval.num_images, num_vis=base.eval.num_vis)
+    for result, vis, w in zip(results, examples, group.workdirs, strict=True):
+        result.update(step=int(base.train.steps), checkpoint="last")
+        if group.is_main:
+            _write_pictures(w, result, vis, r.class_table)
+            files.write_json_atomic(w / "eval.json", result)
+            print(f"final {base.eval.split} mIoU {100 * result['miou']:.2f}% → {w / 'eval.json'}")
+    return results
+
+
+def run_many(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path]
+             ) -> list[dict]:
+    """Train runs that differ only in their seed together (one run: no vmap, any parallel mode)."""
+    group = _open_group(configs, workdirs)
+    base = group.base
+    r = run_lib.build_run(base, seeds=[c.seed for c in configs] if group.vmapped else None)
+    state, start = _restore(group, r)
+    group.writers = [_tensorboard(w) for w in group.workdirs] if group.is_main else []
+    try:
+        state = _train_steps(group, r, state, start)
+    finally:
+        for w in group.writers:
+            if w is not None:
+                w.close()
+    results = _final_eval(group, r, state)
+    for ck in group.ckpts:
+        ck.close()
+    return results
+
+
+def _guard(finite: jax.Array, step: int, workdirs: Sequence[Path]) -> None:
+    if not bool(jax.device_get(finite)):
+        where = ", ".join(str(Path(w) / "checkpoints") for w in workdirs)
+        raise TrainingDiverged(
+            f"loss or gradients became NaN/inf at or before step {step}; stopped without saving, "
+            f"the last good checkpoint in {where} is kept (try a lower train.lr)")
+
+
+def _tensorboard(workdir: Path) -> Any:
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:  # pragma: no cover - tensorboardX is a dependency
+        return None
+    return SummaryWriter(str(workdir / "tb"))
+
+
+def _scalars(writer: Any, row: dict, step: int) -> None:
+    if writer is None:
+        return
+    for key, value in row.items():
+        if key != "step" and value is not None:
+            writer.add_scalar(key, value, step)
+    writer.flush()
+
+
+def _write_pictures(workdir: Path, result: dict, examples: list, table: Any) -> None:
+    plots = workdir / "plots"
+    viz.plot_training_curves(workdir / "metrics.jsonl", plots / "training_curves.png")
+    viz.plot_class_iou(result["iou"], plots / "class_iou.png", colors=table.colors,
+                       title=f"{result['split']} IoU per class (mIoU {100 * result['miou']:.1f}%)")
+    if examples:
+        viz.plot_prediction_grid([e[0] for e in examples], [e[1] for e in examples],
+                                 [e[2] for e in examples], table.colors,
+                                 plots / "predictions.png")
+
+
+def parse_args(argv: Sequence[str]) -> tuple[ml_collections.ConfigDict, Path]:
+    """``--config FILE``, ``--config.a.b=v`` (or ``--config.a.b v``), ``--workdir DIR``."""
+    config, config_path, rest = cli.parse_config_args(argv)
+    p = argparse.ArgumentParser(prog="python -m sfs_jax.train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--workdir", help="run folder (default: workdirs/<config file name>)")
+    args = p.parse_args(rest)
+    workdir = args.workdir or str(Path("workdirs") / (Path(config_path.split(":")[0]).stem
+                                                       if config_path else "default"))
+    return config, Path(workdir)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    config, workdir = parse_args(sys.argv[1:] if argv is None else argv)
+    parallel.initialize_distributed()
+    try:
+        result = run(config, workdir)
+    except (TrainingDiverged, data_lib.DatasetError, checkpoint_lib.CheckpointError,
+            FileNotFoundError, ValueError, KeyError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps({"workdir": str(workdir), "miou": result["miou"],
+                      "num_images": result["num_images"]}))
+    return 0
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=4)
+    sys.exit(main())
