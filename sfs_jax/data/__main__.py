@@ -15,14 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-import ml_collections
-
-from sfs_jax.config import apply_overrides, base_config, load_config_file
-
-
-def _config(path: str | None, overrides: Sequence[str]) -> ml_collections.ConfigDict:
-    config = load_config_file(path) if path else base_config()
-    return apply_overrides(config, list(overrides))
+from sfs_jax import cli
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -69,14 +62,16 @@ def preview(out: str | Path, num: int = 6, size: Sequence[int] = (192, 256), see
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    overrides = [a[len("--config."):] for a in argv if a.startswith("--config.")]
-    rest = [a for a in argv if not a.startswith("--config.")]
+    try:
+        config, _, rest = cli.parse_config_args(argv)
+    except ValueError as e:  # cli.ConfigArgError: one line naming the file or key
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     parser = argparse.ArgumentParser(prog="python -m sfs_jax.data", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     for name in ("check", "bench", "preview"):
         p = sub.add_parser(name)
-        p.add_argument("--config", default=None, help="Python config file (get_config())")
         if name == "check":
             p.add_argument("--split", default="train")
             p.add_argument("--limit", type=int, default=0, help="scan only the first N items")
@@ -91,12 +86,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             p.add_argument("--size", default="192,256", help="h,w")
             p.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(rest)
-    try:
-        config = _config(args.config, overrides)
-    except (KeyError, ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-
     if args.command == "check":
         from sfs_jax.data.check import scan
 
