@@ -58,6 +58,17 @@ def truncate_jsonl(path: str | Path, max_step: int) -> None:
     write_text_atomic(path, "".join(line + "\n" for line in keep))
 
 
+def read_json(path: str | Path) -> Any | None:
+    """A JSON file's value, ``None`` when the file does not exist; bad JSON names the file."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except ValueError as e:
+        raise ValueError(f"{path} is not valid JSON: {e}") from None
+
+
 def read_json_or_yaml(path: str | Path, what: str) -> Any:
     """Parse a ``.yaml``/``.yml`` or JSON file; a missing or unparsable file is one error naming
     ``what`` and the file."""

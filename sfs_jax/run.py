@@ -20,7 +20,7 @@ import ml_collections
 from sfs_jax import checkpoint as checkpoint_lib
 from sfs_jax import config as config_lib
 from sfs_jax import data as data_lib
-from sfs_jax import models, optim, parallel
+from sfs_jax import files, models, optim, parallel
 from sfs_jax import seeds as seeds_lib
 from sfs_jax import step as step_lib
 from sfs_jax.models import layers
@@ -152,13 +152,7 @@ def experiment_diff(old: Mapping[str, Any], new: ml_collections.ConfigDict, *,
 
 def read_config_json(workdir: str | Path) -> dict[str, Any] | None:
     """``workdir/config.json`` as a dict, ``None`` when there is none; bad JSON names the file."""
-    path = Path(workdir) / "config.json"
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except ValueError as e:
-        raise ValueError(f"{path} is not valid JSON: {e}") from None
+    return files.read_json(Path(workdir) / "config.json")
 
 
 def check_same_experiment(workdir: str | Path, config: ml_collections.ConfigDict) -> None:

@@ -94,15 +94,6 @@ def mean_std(values: Sequence[float | None], scale: float = 100.0) -> Stat:
     return Stat(float(np.mean(xs)), std, int(xs.size))
 
 
-def _read_json(path: Path) -> Any | None:
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text())
-    except ValueError as e:
-        raise ValueError(f"{path} is not valid JSON: {e}") from None
-
-
 def result_file(split: str | None) -> str:
     """The per-run result a summary reads: ``eval.json`` (the run's own split) or
     ``eval_<split>.json``."""
@@ -112,12 +103,12 @@ def result_file(split: str | None) -> str:
 def _result(sweep_dir: Path, name: str, entry: Mapping[str, Any], split: str | None = None
             ) -> RunResult:
     workdir = sweep_dir / name
-    evaluation = _read_json(workdir / result_file(split))
-    config = _read_json(workdir / "config.json")
+    evaluation = files.read_json(workdir / result_file(split))
+    config = files.read_json(workdir / "config.json")
     config = flatten(config) if config is not None else dict(entry.get("overrides") or {})
     error = entry.get("error")
     if error is None and (workdir / "error.json").is_file():
-        error = (_read_json(workdir / "error.json") or {}).get("traceback")
+        error = (files.read_json(workdir / "error.json") or {}).get("traceback")
     state = "done" if evaluation is not None else entry.get("state") or "pending"
     if state == "done" and evaluation is None:
         state = "partial"
@@ -133,7 +124,7 @@ def load_results(sweep_dir: str | Path, split: str | None = None
     sweep_dir = Path(sweep_dir)
     if not sweep_dir.is_dir():
         raise FileNotFoundError(f"sweep folder not found: {sweep_dir}")
-    meta = _read_json(sweep_dir / "sweep.json")
+    meta = files.read_json(sweep_dir / "sweep.json")
     if meta is not None:
         runs = [_result(sweep_dir, r["name"], r, split) for r in meta.get("runs", [])]
         return runs, meta
