@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -12,6 +11,7 @@ import ml_collections
 
 from sfs_jax import files
 from sfs_jax import run as run_lib
+from sfs_jax.studies import claim
 from sfs_jax.studies.spec import RunSpec, Sweep, SweepError
 
 
@@ -32,55 +32,77 @@ def config_diff(workdir: Path, config: ml_collections.ConfigDict) -> list[str]:
 
 
 def run_state(workdir: Path) -> str:
-    """``done`` (eval.json), ``failed`` (error.json), ``partial`` (started) or ``pending``."""
+    """``done`` (eval.json), ``failed`` (error.json), ``running`` (another worker holds its claim),
+    ``partial`` (started) or ``pending``."""
     if (workdir / "eval.json").is_file():
         return "done"
     if (workdir / "error.json").is_file():
         return "failed"
+    if claim.held_elsewhere(workdir):
+        return "running"
     return "partial" if workdir.exists() else "pending"
 
 
+RUN_RECORD = "run.json"
+RECORD_KEYS = ("state", "started", "finished", "seconds", "error")
+
+
 class SweepRecord:
-    """``sweep.json``: the sweep's description and one entry per run, rewritten atomically."""
+    """``sweep.json``: the sweep's description and one entry per run.
+
+    Each run's own record (state, times, error) lives in ``RUN_WORKDIR/run.json``, written only by
+    the worker holding the run's claim; ``sweep.json`` is the merged view, rebuilt from every
+    run's files under a lock and replaced atomically, so several workers sharing a sweep folder
+    never drop each other's updates."""
 
     def __init__(self, path: Path, sweep: Sweep, runs: Sequence[RunSpec], base: str,
                  set_overrides: Mapping[str, Any]):
         self.path = path
-        old = {}
-        if path.is_file():
-            try:
-                old = {r["name"]: r for r in json.loads(path.read_text()).get("runs", [])}
-            except (ValueError, KeyError, TypeError):
-                old = {}
         self.data = {
             "name": sweep.name, "description": sweep.description, "sweep_file": sweep.source,
             "base": base, "fixed": sweep.fixed, "set": dict(set_overrides),
             "seed_key": sweep.seed_key, "seeds": list(sweep.seeds or []),
             "group_by": list(sweep.group_by) if sweep.group_by is not None else None,
             "display": {k: [[v, t] for v, t in d.items()] for k, d in sweep.display.items()},
-            "runs": [],
+            "runs": [{"name": run.name, "group": run.group, "label": run.label,
+                      "varied": run.varied, "seed": run.seed, "overrides": run.overrides}
+                     for run in runs],
         }
-        for run in runs:
-            entry = {"name": run.name, "group": run.group, "label": run.label,
-                     "varied": run.varied, "seed": run.seed, "overrides": run.overrides,
-                     "state": run_state(path.parent / run.name)}
-            prev = old.get(run.name, {})
-            for key in ("started", "finished", "seconds", "error"):
-                if key in prev and entry["state"] != "pending":
-                    entry[key] = prev[key]
-            if entry["state"] == "done":
-                entry.pop("error", None)
-            self.data["runs"].append(entry)
         self._by_name = {r["name"]: r for r in self.data["runs"]}
+        self._mine: dict[str, dict[str, Any]] = {}
+
+    def state(self, name: str) -> str:
+        return self._by_name[name].get("state", "pending")
 
     def update(self, name: str, **fields: Any) -> None:
-        entry = self._by_name[name]
+        """Change this worker's record of run ``name`` (``None`` removes a field), then save."""
+        run_dir = self.path.parent / name
+        mine = self._mine.setdefault(name, dict(files.read_json(run_dir / RUN_RECORD) or {}))
         for key, value in fields.items():
             if value is None:
-                entry.pop(key, None)
+                mine.pop(key, None)
             else:
-                entry[key] = value
+                mine[key] = value
+        files.write_json_atomic(run_dir / RUN_RECORD, mine)
         self.save()
 
     def save(self) -> None:
-        files.write_json_atomic(self.path, self.data)
+        with claim.locked_file(self.path):
+            for entry in self.data["runs"]:
+                self._refresh(entry)
+            files.write_json_atomic(self.path, self.data)
+
+    def _refresh(self, entry: dict[str, Any]) -> None:
+        run_dir = self.path.parent / entry["name"]
+        own = files.read_json(run_dir / RUN_RECORD) if (run_dir / RUN_RECORD).is_file() else {}
+        state = run_state(run_dir)
+        for key in RECORD_KEYS:
+            entry.pop(key, None)
+        if state != "pending":
+            entry.update({k: own[k] for k in RECORD_KEYS if k in (own or {})})
+        # The files are the truth for finished, failed and claimed runs; the record keeps
+        # 'interrupted' and this worker's 'running' of a partial run.
+        if state in ("done", "failed", "running", "pending") or "state" not in entry:
+            entry["state"] = state
+        if state == "done":
+            entry.pop("error", None)

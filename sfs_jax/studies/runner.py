@@ -19,6 +19,7 @@ import ml_collections
 from sfs_jax import config as config_lib
 from sfs_jax import files
 from sfs_jax.studies import aggregate as aggregate_lib
+from sfs_jax.studies import claim
 from sfs_jax.studies.record import SweepRecord, config_diff, now, run_state
 from sfs_jax.studies.spec import (
     RunSpec,
@@ -82,6 +83,7 @@ class SweepResult:
     ran: list[str]
     failed: list[str]
     eval_failed: list[str] = dataclasses.field(default_factory=list)  # "name: split"
+    selected: list[RunSpec] = dataclasses.field(default_factory=list)  # what this worker took
 
     @property
     def ok(self) -> bool:
@@ -93,7 +95,8 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
               only: str | None = None, run_fn: RunFn | None = None, use_subprocess: bool = False,
               base: str | Path | None = None, dry_run: bool = False, progress: bool = True,
               aggregate: bool = True, check_values: bool | None = None,
-              eval_splits: Sequence[str] = ()) -> SweepResult:
+              eval_splits: Sequence[str] = (), index: int | None = None,
+              shard: tuple[int, int] | None = None) -> SweepResult:
     """Validate every run, then train the unfinished ones in order (see the module docstring).
 
     ``run_fn(config, workdir)`` trains one run (default :func:`sfs_jax.training.train.run`); it
@@ -103,15 +106,17 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     i.e. without an injected ``run_fn``). Each of ``eval_splits`` (e.g. ``["test"]``) evaluates
     every finished run's best-on-validation checkpoint on that split into ``eval_<split>.json``
     (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``.
+
+    ``only`` / ``index`` / ``shard`` pick runs (:func:`select_runs`). Several workers may run the
+    same sweep folder at once: each run is trained only under its claim (:mod:`.claim`); a run
+    another live worker holds is skipped, one whose worker died is claimed and resumed.
     """
     sweep_dir = Path(sweep_dir)
     if not isinstance(set_overrides, Mapping):
         set_overrides = parse_set(set_overrides)
     runs, configs = _checked_runs(sweep, set_overrides, base,
                                   check_values if check_values is not None else run_fn is None)
-    selected = [r for r in runs if only is None or only in r.name]
-    if only is not None and not selected:
-        raise SweepError(f"--only '{only}' matches none of the {len(runs)} runs")
+    selected = select_runs(runs, only=only, index=index, shard=shard)
     mismatched = [f"{r.name} ({'; '.join(d)})" for r in selected
                   if (d := config_diff(sweep_dir / r.name, configs[r.name]))]
     if mismatched:
@@ -119,7 +124,7 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
                          f"{', '.join(mismatched)}; use another --workdir")
     states = {r.name: run_state(sweep_dir / r.name) for r in runs}
     if dry_run:
-        return SweepResult(sweep_dir, runs, states, ran=[], failed=[])
+        return SweepResult(sweep_dir, runs, states, ran=[], failed=[], selected=selected)
 
     base_text = str(base if base is not None else
                     sweep.base if not isinstance(sweep.base, ml_collections.ConfigDict)
@@ -137,11 +142,19 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     try:
         for run in todo:
             bar.set_postfix_str(run.name)
-            error = _train_one(record, run, configs[run.name], sweep_dir / run.name, run_fn)
-            (failed if error else ran).append(run.name)
-            if error:
-                bar.write(f"run {run.name} failed: {error}")
-            states[run.name] = record._by_name[run.name]["state"]
+            workdir = sweep_dir / run.name
+            held = None if run_state(workdir) == "done" else claim.try_claim(workdir)
+            if held is None:  # done since the listing, or another live worker trains it
+                states[run.name] = run_state(workdir)
+            else:
+                with held:
+                    if run_state(workdir) != "done":  # it may have finished since the listing
+                        held.log()
+                        error = _train_one(record, run, configs[run.name], workdir, run_fn)
+                        (failed if error else ran).append(run.name)
+                        if error:
+                            bar.write(f"run {run.name} failed: {error}")
+                    states[run.name] = run_state(workdir)
             bar.update(1)
     finally:
         bar.close()
@@ -152,7 +165,28 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
             progress=progress)]
     if aggregate:
         _aggregate(sweep_dir, eval_splits)
-    return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed)
+    return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed,
+                       selected=selected)
+
+
+def select_runs(runs: Sequence[RunSpec], *, only: str | None = None, index: int | None = None,
+                shard: tuple[int, int] | None = None) -> list[RunSpec]:
+    """The runs whose name contains ``only``; of those (the ``--dry-run`` listing) the one at
+    position ``index`` (a job-array task id), or every ``N``-th from ``I`` for ``shard=(I, N)``."""
+    selected = [r for r in runs if only is None or only in r.name]
+    if only is not None and not selected:
+        raise SweepError(f"--only '{only}' matches none of the {len(runs)} runs")
+    if index is not None:
+        if not 0 <= index < len(selected):
+            raise SweepError(f"--index {index} is outside the {len(selected)} runs "
+                             f"(0..{len(selected) - 1}; see --dry-run)")
+        selected = [selected[index]]
+    if shard is not None:
+        i, n = shard
+        if n < 1 or not 0 <= i < n:
+            raise SweepError(f"--shard {i}/{n}: need 0 <= I < N")
+        selected = selected[i::n]
+    return selected
 
 
 def _checked_runs(sweep: Sweep, set_overrides: Mapping[str, Any], base: str | Path | None,

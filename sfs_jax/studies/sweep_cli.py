@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from sfs_jax.studies import aggregate as aggregate_lib
+from sfs_jax.studies import slurm
 from sfs_jax.studies import spec as spec_lib
 from sfs_jax.studies.naming import safe_name
 from sfs_jax.studies.runner import RunFn, run_sweep, use_compilation_cache
@@ -34,7 +35,51 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--eval-split", dest="eval_splits", action="append", default=[],
                    metavar="SPLIT", help="also evaluate every finished run's best checkpoint on "
                    "SPLIT (e.g. test) into eval_SPLIT.json and summary_SPLIT.* (repeatable)")
-    return p.parse_args(list(argv))
+    cluster = p.add_argument_group("several machines / workers")
+    cluster.add_argument("--index", type=int, metavar="I",
+                         help="train only run I of the --dry-run listing (a job-array task id)")
+    cluster.add_argument("--shard", type=_shard, metavar="I/N",
+                         help="train every N-th run of the listing, starting at run I")
+    cluster.add_argument("--no-aggregate", action="store_true",
+                         help="leave the summaries to a later --aggregate-only (array tasks)")
+    cluster.add_argument("--emit-slurm", metavar="DIR",
+                         help="write train.sbatch / aggregate.sbatch / submit.sh for a SLURM job "
+                              "array over the listing (one task per run) and exit")
+    for opt, default, text in (("partition", "", "SLURM partition"),
+                               ("gpus", 1, "GPUs per task"), ("cpus", 8, "CPUs per task"),
+                               ("mem", "32G", "memory per task"), ("time", "24:00:00",
+                                                                    "time limit per task"),
+                               ("max-parallel", 0, "tasks running at once (0: no limit)"),
+                               ("account", "", "SLURM account"),
+                               ("setup", "", "shell line run first in every job")):
+        cluster.add_argument(f"--slurm-{opt}", default=default, type=type(default), help=text)
+    args = p.parse_args(list(argv))
+    if args.index is not None and args.shard is not None:
+        p.error("--index and --shard exclude each other")
+    return args
+
+
+def _shard(text: str) -> tuple[int, int]:
+    i, sep, n = text.partition("/")
+    if not (sep and i.strip().isdigit() and n.strip().isdigit()):
+        raise argparse.ArgumentTypeError(f"--shard takes I/N (e.g. 0/4), got '{text}'")
+    return int(i), int(n)
+
+
+def emit_slurm(args: argparse.Namespace, runs: int, sweep_name: str, sweep_dir: Path) -> int:
+    extra = [a for k, v in (("--base", args.base), ("--only", args.only)) if v for a in (k, v)]
+    extra += [a for item in args.set for a in ("--set", item)]
+    extra += [a for split in args.eval_splits for a in ("--eval-split", split)]
+    opts = slurm.SlurmOptions(partition=args.slurm_partition, gpus=args.slurm_gpus,
+                              cpus=args.slurm_cpus, mem=args.slurm_mem, time=args.slurm_time,
+                              max_parallel=args.slurm_max_parallel, account=args.slurm_account,
+                              python=sys.executable, setup=args.slurm_setup)
+    paths = slurm.emit(args.emit_slurm, sweep_file=args.sweep_file, sweep_dir=sweep_dir,
+                       sweep_name=safe_name(sweep_name), num_runs=runs, extra_args=extra,
+                       opts=opts)
+    print(f"wrote {paths['train']} (array of {runs} tasks), {paths['aggregate']}; "
+          f"submit with: bash {paths['submit']}")
+    return 0
 
 
 def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
@@ -43,24 +88,29 @@ def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
         sweep = load_sweep(args.sweep_file)
         sweep_dir = (Path(args.workdir) if args.workdir
                      else Path("workdirs") / "sweeps" / safe_name(sweep.name))
-        if not (args.dry_run or args.aggregate_only):
+        if not (args.dry_run or args.aggregate_only or args.emit_slurm):
             use_compilation_cache(sweep_dir)
         if args.aggregate_only:
             for split in (None, *args.eval_splits):
                 aggregate_lib.aggregate(sweep_dir, split=split)
                 print(f"wrote {sweep_dir / (f'summary_{split}.md' if split else 'summary.md')}")
             return 0
+        listing_only = args.dry_run or bool(args.emit_slurm)
         result = run_sweep(sweep, sweep_dir, set_overrides=args.set, only=args.only,
                            run_fn=run_fn, use_subprocess=args.subprocess, base=args.base,
-                           dry_run=args.dry_run, progress=not args.no_progress,
-                           eval_splits=args.eval_splits)
+                           dry_run=listing_only, progress=not args.no_progress,
+                           eval_splits=args.eval_splits, index=args.index, shard=args.shard,
+                           aggregate=not args.no_aggregate)
+        if args.emit_slurm:
+            return emit_slurm(args, len(result.selected), sweep.name, sweep_dir)
     except (SweepError, FileNotFoundError, KeyError, ValueError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
         return 2
     if args.dry_run:
-        selected = [r for r in result.runs if args.only is None or args.only in r.name]
-        for run in selected:
-            print(f"{result.states[run.name]:8s} {run.name}  {json.dumps(run.overrides)}")
+        selected = result.selected
+        for i, run in enumerate(selected):
+            print(f"[{i:3d}] {result.states[run.name]:8s} {run.name}  "
+                  f"{json.dumps(run.overrides)}")
         print(f"{len(selected)} runs ({sum(result.states[r.name] == 'done' for r in selected)} "
               f"done) in {sweep_dir}; all {len(result.runs)} configs are valid")
         return 0
