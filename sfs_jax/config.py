@@ -27,6 +27,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.backbone = "resnet18"  # resnet18 | resnet34 (for ResNet-based nets)
     c.model.pretrained = ""  # path to torchvision resnet weights (.pth / .npz / .safetensors)
     c.model.width = 128  # decoder / context width where the network has one
+    # bisenet: FFM channel attention. v1 (default) = the published BiSeNet V1 (1x1 conv to C/4,
+    # ReLU, 1x1 conv, sigmoid; no BN) | bn = conv + BatchNorm (the widely used implementation's)
+    c.model.ffm = "v1"
     c.model.dcrm = ml_collections.ConfigDict()
     c.model.dcrm.enabled = True
     c.model.dcrm.filter = "dynamic"  # dynamic | static

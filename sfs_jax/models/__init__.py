@@ -6,6 +6,7 @@ A registry entry is a factory called with keyword arguments only::
 
     factory(num_classes=int, backbone=str, width=int, axis_name=str | None, dtype=jnp.dtype)
 
+(plus, where the network has one, a keyword of :data:`NET_OPTIONS` such as BiSeNet's ``ffm``)
 and returning a Linen module called as ``net(x_normalised, train) -> (logits_native, aux_tuple)``.
 A module class whose fields include those five names is such a factory, as is a function::
 
@@ -27,6 +28,7 @@ H×W (plus the upsampled auxiliary logits when ``train=True``).
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
@@ -151,16 +153,42 @@ class SegmentationModel(nn.Module):
         return logits, tuple(resize(a, size, "bilinear").astype(jnp.float32) for a in aux)
 
 
+#: ``config.model`` keys that only some networks take, with the value every other network
+#: accepts (and ignores): a factory that takes the keyword gets it, any other refuses a
+#: non-default value. ``ffm``: BiSeNet's FFM attention (``models.bisenet.FFMS``).
+NET_OPTIONS: dict[str, Any] = {"ffm": "v1"}
+
+
+def _takes(factory: Callable[..., nn.Module], key: str) -> bool:
+    fields = getattr(factory, "__dataclass_fields__", None)
+    if fields is not None:
+        return key in fields
+    return key in inspect.signature(factory).parameters
+
+
 def create(name: str, num_classes: int, *, dcrm: Mapping[str, Any] | DCRMConfig | None = None,
            backbone: str = "resnet18", width: int = 128, axis_name: str | None = None,
-           dtype: Dtype | str = jnp.float32) -> SegmentationModel:
-    """Build the registered network ``name`` wrapped in a :class:`SegmentationModel`."""
+           dtype: Dtype | str = jnp.float32, **options: Any) -> SegmentationModel:
+    """Build the registered network ``name`` wrapped in a :class:`SegmentationModel`.
+
+    ``options``: keys of :data:`NET_OPTIONS` (e.g. ``ffm='bn'`` for BiSeNet), passed to the
+    factories that take them; a non-default value for a network without it is a ``ValueError``.
+    """
     if name not in MODELS:
         raise ValueError(f"unknown model '{name}' (known: {', '.join(sorted(MODELS))})")
     dtype = _as_dtype(dtype)
     dcrm_config, placement = parse_dcrm(dcrm)
-    net = MODELS[name](num_classes=num_classes, backbone=backbone, width=width,
-                       axis_name=axis_name, dtype=dtype)
+    factory = MODELS[name]
+    net_kw = {}
+    for key, value in options.items():
+        if key not in NET_OPTIONS:
+            raise ValueError(f"unknown model option '{key}' (known: {sorted(NET_OPTIONS)})")
+        if _takes(factory, key):
+            net_kw[key] = value
+        elif value != NET_OPTIONS[key]:
+            raise ValueError(f"model.{key}={value!r} does not apply to model '{name}'")
+    net = factory(num_classes=num_classes, backbone=backbone, width=width,
+                  axis_name=axis_name, dtype=dtype, **net_kw)
     return SegmentationModel(net=net, num_classes=num_classes, dcrm=dcrm_config,
                              placement=placement, axis_name=axis_name, dtype=dtype)
 
@@ -173,9 +201,11 @@ def create_from_config(model_config: Any, num_classes: int, axis_name: str | Non
     :func:`sfs_jax.models.weights.apply_pretrained`.
     """
     dcrm = model_config.get("dcrm", None)
+    options = {k: model_config.get(k) for k in NET_OPTIONS if model_config.get(k) is not None}
     return create(model_config.name, num_classes, dcrm=dcrm,
                   backbone=model_config.get("backbone", "resnet18"),
-                  width=int(model_config.get("width", 128)), axis_name=axis_name, dtype=dtype)
+                  width=int(model_config.get("width", 128)), axis_name=axis_name, dtype=dtype,
+                  **options)
 
 
 def model_names() -> Sequence[str]:

@@ -49,12 +49,19 @@ class AttentionRefinement(nn.Module):
         return x * nn.sigmoid(a)
 
 
+#: FFM channel attentions: ``'v1'`` the published BiSeNet V1's (global average → 1×1 conv to
+#: C/4 → ReLU → 1×1 conv → sigmoid, no BatchNorm; the default), ``'bn'`` the conv + BatchNorm
+#: attention the widely used PyTorch implementation later moved to (global average → 1×1 conv →
+#: BN → sigmoid).
+FFMS = ("v1", "bn")
+
+
 class FeatureFusion(nn.Module):
-    """FFM: concat → 1×1 ConvBNReLU, channel attention (gap → 1×1 → ReLU → 1×1 → sigmoid),
-    ``out = x·a + x``. The attention's bottleneck is ``features // 4`` wide (as in the widely used
-    reference implementation of BiSeNet)."""
+    """FFM: concat → 1×1 ConvBNReLU, channel attention ``a`` (see :data:`FFMS`), ``out = x·a + x``.
+    With ``ffm='v1'`` the attention's bottleneck is ``features // 4`` wide."""
 
     features: int
+    ffm: str = "v1"
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
 
@@ -63,8 +70,14 @@ class FeatureFusion(nn.Module):
         x = jnp.concatenate([spatial, context], axis=-1)
         x = ConvBNReLU(self.features, 1, axis_name=self.axis_name, dtype=self.dtype,
                        name="conv")(x, train)
-        a = conv(self.features // 4, 1, dtype=self.dtype, name="att_conv1")(_global_avg(x))
-        a = conv(self.features, 1, dtype=self.dtype, name="att_conv2")(nn.relu(a))
+        if self.ffm == "v1":
+            a = conv(self.features // 4, 1, dtype=self.dtype, name="att_conv1")(_global_avg(x))
+            a = conv(self.features, 1, dtype=self.dtype, name="att_conv2")(nn.relu(a))
+        elif self.ffm == "bn":
+            a = conv(self.features, 1, dtype=self.dtype, name="att_conv")(_global_avg(x))
+            a = batch_norm(train, self.axis_name, self.dtype, name="att_bn")(a)
+        else:
+            raise ValueError(f"model.ffm must be one of {FFMS}, got '{self.ffm}'")
         return x * nn.sigmoid(a) + x
 
 
@@ -87,12 +100,14 @@ class BiSeNet(nn.Module):
     """``BiSeNet(num_classes)(x_normalised, train) -> (logits at 1/8, (aux at 1/8, aux at 1/16))``.
 
     ``width`` is the spatial/context width (128 in the paper); FFM and the main head use
-    ``2·width``; the auxiliary heads use 64 mid channels.
+    ``2·width``; the auxiliary heads use 64 mid channels. ``ffm`` picks the FFM's attention
+    (:data:`FFMS`).
     """
 
     num_classes: int
     backbone: str = "resnet18"
     width: int = 128
+    ffm: str = "v1"
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
 
@@ -115,7 +130,7 @@ class BiSeNet(nn.Module):
         c16_sum = AttentionRefinement(self.width, name="arm16", **kw)(s16, train) + c16
         c8 = ConvBNReLU(self.width, 3, name="refine16", **kw)(upsample_to(c16_sum, sp), train)
 
-        fused = FeatureFusion(2 * self.width, name="ffm", **kw)(sp, c8, train)
+        fused = FeatureFusion(2 * self.width, self.ffm, name="ffm", **kw)(sp, c8, train)
         logits = SegHead(self.num_classes, 2 * self.width, name="head", **kw)(fused, train)
         aux8 = SegHead(self.num_classes, 64, name="aux8", **kw)(c8, train)
         aux16 = SegHead(self.num_classes, 64, name="aux16", **kw)(c16, train)
@@ -124,6 +139,9 @@ class BiSeNet(nn.Module):
 
 @register("bisenet")
 def _bisenet(num_classes: int, backbone: str = "resnet18", width: int = 128,
-             axis_name: str | None = None, dtype: Dtype = jnp.float32) -> BiSeNet:
-    return BiSeNet(num_classes=num_classes, backbone=backbone, width=width,
+             axis_name: str | None = None, dtype: Dtype = jnp.float32,
+             ffm: str = "v1") -> BiSeNet:
+    if ffm not in FFMS:
+        raise ValueError(f"model.ffm must be one of {FFMS}, got '{ffm}'")
+    return BiSeNet(num_classes=num_classes, backbone=backbone, width=width, ffm=ffm,
                    axis_name=axis_name, dtype=dtype)
