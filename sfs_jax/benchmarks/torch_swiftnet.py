@@ -35,9 +35,13 @@ from sfs_jax.benchmarks.torch_bisenet import (
     bn_keys,
     conv_keys,
     load_mapped,
+    parameter_count,
     resnet_keys,
 )
 from sfs_jax.models.resnet import WIDTHS, resnet_depth
+
+__all__ = ["SemsegModel", "build_swiftnet", "load_flax_variables", "parameter_count",
+           "swiftnet_key_map"]
 
 
 def upsample(x, size):
