@@ -1,6 +1,7 @@
 """Deployment artefacts at an odd size (45×61): ONNX (onnxruntime) and jax.export (loaded by a
 process without the model code) agree with the JAX model; the rewrites behind the ONNX path are
-exact; the CLI writes both with a check; bad artefacts are named."""
+exact; the files the CLI writes agree with the trained model, also at 640×1280 (slow); bad
+artefacts are named."""
 
 from __future__ import annotations
 
@@ -154,9 +155,54 @@ def test_cli_exports_both_formats(tmp_path, capsys):
     meta = json.loads((tmp_path / f"model_{H}x{W}.jaxexport.json").read_text())
     assert meta["source"]["checkpoint"] == "best" and meta["model"]["name"] == "bisenet"
     assert meta["source"]["step"] == 2 and meta["classes"]["name"] == "sfs"
-    scores, ids = ex.OnnxRunner(report["onnx"])(scenes(1, size=(H, W))[0])
+    images = scenes(1, size=(H, W))[0]
+    scores, ids = ex.OnnxRunner(report["onnx"])(images)
     assert scores.shape == (1, H, W, 11) and ids.shape == (1, H, W)
     np.testing.assert_allclose(scores.sum(-1), 1.0, atol=1e-5)
+    # Both files the CLI wrote, run back against the trained model applied directly.
+    reference = _direct_reference(images)
+    assert_same_as_model(reference, scores, ids)
+    exported, _ = ex.load_stablehlo(report["stablehlo"])
+    assert_same_as_model(reference, *map(np.asarray, jax.device_get(exported.call(images))))
+
+
+def _direct_reference(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """softmax / argmax of the tiny run's model applied directly (not ``inference_function``)."""
+    p = tiny_predictor()
+    logits = jax.jit(lambda v, x: p.model.apply(v, x, train=False))(p.variables, images)
+    scores = np.asarray(jax.nn.softmax(logits, axis=-1))
+    return scores, scores.argmax(-1)
+
+
+def assert_same_as_model(reference, scores, ids, score_tol: float = 1e-5) -> None:
+    """Scores everywhere; ids where the reference's two best scores are ≥ 1e-4 apart (the tiny
+    run's scores are nearly uniform after two steps, and a near-tie may flip on reassociation)."""
+    ref_scores, ref_ids = reference
+    assert scores.shape == ref_scores.shape and ids.shape == ref_ids.shape
+    assert np.abs(scores - ref_scores).max() <= score_tol
+    top2 = np.sort(ref_scores, axis=-1)[..., -2:]
+    clear = (top2[..., 1] - top2[..., 0]) >= 1e-4
+    assert clear.mean() > 0.5  # most pixels are compared
+    np.testing.assert_array_equal(ids[clear], ref_ids[clear])
+
+
+@pytest.mark.slow
+def test_cli_export_at_640x1280(tmp_path, capsys):
+    """The paper's frame size (1280×640, batch 1): both formats with the CLI's check, and the
+    ONNX file against the model applied directly."""
+    pytest.importorskip("jax2onnx")
+    pytest.importorskip("onnxruntime")
+    code = ex.main(["--workdir", str(tiny_workdir()), "--height", "640", "--width", "1280",
+                    "--out", str(tmp_path), "--check"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert report["onnx"] == str(tmp_path / "model_640x1280.onnx")
+    for key in ("onnx_check", "stablehlo_check"):
+        assert report[key]["max_score_diff"] <= 1e-5, report
+    images = ex.sample_images(640, 1280)
+    scores, ids = ex.OnnxRunner(report["onnx"])(images)
+    assert scores.shape == (1, 640, 1280, 11)
+    assert_same_as_model(_direct_reference(images), scores, ids)
 
 
 def test_cli_and_loader_errors_name_the_file(tmp_path, capsys):
