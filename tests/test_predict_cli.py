@@ -94,22 +94,33 @@ def test_folder_with_a_corrupt_file_and_a_video(tmp_path, capsys):
     assert [f["input"] for f in report["failures"]] == [str(inputs / "broken.png")]
 
 
-def test_bench_and_custom_policy(tmp_path, monkeypatch, capsys):
+def test_bench_and_custom_policy(tmp_path, capsys):
+    """The real workdir (no stand-in loader): ``--bench`` reports the run's model; a custom
+    policy decides the traversability PNGs, checked pixel by pixel against the saved ids."""
     policy = tmp_path / "strict.yaml"
     policy.write_text("traversable: [Sidewalk]\nnot_traversable: [Grass, Asphalt road]\n")
-    seen = {}
-
-    def fake_load(args):  # reuse the session's predictor instead of reloading the workdir
-        seen["policy"] = args.policy
-        return tiny_predictor()
-
-    monkeypatch.setattr(predict, "load_predictor", fake_load)
-    code = predict.main(["--workdir", "unused", "--bench", *map(str, SIZE), "--runs", "2",
+    workdir = str(tiny_workdir())
+    code = predict.main(["--workdir", workdir, "--bench", *map(str, SIZE), "--runs", "2",
                          "--policy", str(policy)])
-    assert code == 0 and seen["policy"] == str(policy)
+    assert code == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["height"] == SIZE[0] and result["width"] == SIZE[1] and result["fps"] > 0
     assert result["model"] == "bisenet" and result["dcrm"] is True
+
+    inputs, out = tmp_path / "in", tmp_path / "out"
+    for i, image in enumerate(scenes(2)[0]):
+        video_lib.write_image(inputs / f"f{i}.png", image)
+    assert predict.main(["--workdir", workdir, str(inputs), "--out", str(out), "--quiet",
+                         "--save-ids", "--policy", str(policy)]) == 0
+    green, red, grey = (40, 180, 70), (220, 40, 40), (64, 64, 64)  # traversability.COLORS
+    for i in range(2):
+        ids = video_lib.read_image(out / "ids" / f"f{i}.png")[..., 0]
+        view = video_lib.read_image(out / "traversability" / f"f{i}.png")
+        want = np.empty((*ids.shape, 3), np.uint8)
+        want[:] = grey  # every class the strict policy does not list
+        want[ids == 3] = green  # Sidewalk
+        want[(ids == 7) | (ids == 1)] = red  # Grass, Asphalt road
+        np.testing.assert_array_equal(view, want)
 
 
 def test_unknown_policy_class_fails_before_any_work(tmp_path, monkeypatch, capsys):

@@ -7,10 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import torch
 from _fixtures import SIZE, scenes, tiny_predictor
 
-from sfs_jax import traversability as trav
 from sfs_jax.predictor import Predictor, resize_nearest
 
 
@@ -92,6 +90,7 @@ def test_resize_to_network_resolution_and_back(predictor):
 
 @pytest.mark.parametrize("src, dst", [((7, 9), (16, 20)), ((16, 20), (7, 9)), ((5, 5), (5, 11))])
 def test_resize_nearest_matches_pytorch_nearest_exact(src, dst):
+    torch = pytest.importorskip("torch")
     ids = np.random.default_rng(0).integers(0, 11, (2, *src)).astype(np.int32)
     got = np.asarray(resize_nearest(jnp.asarray(ids), dst))
     ref = torch.nn.functional.interpolate(torch.from_numpy(ids[:, None].astype(np.float32)),
@@ -99,12 +98,22 @@ def test_resize_nearest_matches_pytorch_nearest_exact(src, dst):
     np.testing.assert_array_equal(got, ref.astype(np.int32))
 
 
-def test_traversability_and_summary_use_the_policy(predictor, images):
-    ids = predictor.predict(images[0])
+def test_traversability_and_summary_values(predictor):
+    """Hand-made ids through the predictor's default policy (configs/traversability.yaml): the
+    map and the per-band fractions are the values worked out by hand."""
+    ids = np.array([[3, 1, 7, 255],   # sidewalk, asphalt, grass, ignored
+                    [9, 10, 0, 12],   # traversable curb, non-traversable curb, non-trav., unknown
+                    [2, 2, 4, 4],     # crosswalk ×2, indoor floor ×2
+                    [1, 7, 9, 5]],    # asphalt, grass, traversable curb, braille block
+                   np.int32)
     tmap = predictor.traversability(ids)
-    np.testing.assert_array_equal(tmap, trav.traversability_map(ids, predictor.class_table))
-    summary = predictor.summarize(ids, bands=4)
-    assert summary == trav.summarize(tmap, bands=4)
+    np.testing.assert_array_equal(tmap, [[2, 0, 1, 255], [2, 0, 0, 255], [2, 2, 2, 2],
+                                         [0, 1, 2, 2]])
+    s = predictor.summarize(ids, bands=2)  # rows 2-3, columns 0-1 and 2-3
+    assert s["traversable"] == [0.5, 1.0]
+    assert s["caution"] == [0.25, 0.0]
+    assert s["not_traversable"] == [0.25, 0.0]
+    assert s["best_band"] == 1
 
 
 def test_bad_inputs_are_refused(predictor, images):
