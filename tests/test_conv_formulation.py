@@ -1,0 +1,101 @@
+"""The shape-chosen convolution (layers.conv2d / layers.Conv) equals XLA's convolution."""
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfs_jax.models import layers
+
+# (input shape, kernel shape, strides, dilation, padding): every kind of conv our nets use, on
+# maps where 'auto' picks im2col (an output side <= 2) and where it keeps XLA's convolution.
+CASES = [
+    ((2, 2, 3, 16), (3, 3, 16, 8), (1, 1), (1, 1), ((1, 1), (1, 1))),  # last stage at 64x96
+    ((2, 4, 6, 8), (3, 3, 8, 16), (2, 2), (1, 1), ((1, 1), (1, 1))),  # stride 2 to 2x3
+    ((1, 5, 3, 8), (3, 3, 8, 8), (1, 1), (2, 2), ((2, 2), (2, 2))),  # dilated (ERF-PSPNet)
+    ((2, 5, 7, 4), (3, 3, 4, 6), (2, 2), (1, 1), ((1, 1), (1, 1))),  # odd sizes, stride 2
+    ((2, 9, 11, 3), (7, 7, 3, 8), (2, 2), (1, 1), ((3, 3), (3, 3))),  # stem
+    ((1, 3, 4, 6), (1, 3, 6, 5), (1, 1), (1, 1), ((0, 0), (1, 1))),  # asymmetric 1x3
+    ((2, 4, 6, 8), (1, 1, 8, 16), (2, 2), (1, 1), ((0, 0), (0, 0))),  # 1x1 stride 2 shortcut
+    ((2, 1, 1, 8), (1, 1, 8, 4), (1, 1), (1, 1), ((0, 0), (0, 0))),  # 1x1 on a global average
+]
+
+
+def _xla(x, k, strides, dilation, padding):
+    return jax.lax.conv_general_dilated(x, k, strides, padding, rhs_dilation=dilation,
+                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+@pytest.mark.parametrize("method", ["auto", "im2col"])
+@pytest.mark.parametrize("case", CASES, ids=[str(c[0]) + str(c[1][:2]) for c in CASES])
+def test_conv2d_values_and_gradients_equal_xla(case, method):
+    xs, ks, strides, dilation, padding = case
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal(xs), jnp.float32)
+    k = jnp.asarray(rng.standard_normal(ks), jnp.float32)
+    ct = None
+
+    def ours(x, k):
+        with layers.conv_method(method):
+            return layers.conv2d(x, k, strides, padding, dilation)
+
+    ref = _xla(x, k, strides, dilation, padding)
+    out = ours(x, k)
+    assert out.shape == ref.shape
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-4)
+    ct = jnp.asarray(rng.standard_normal(ref.shape), jnp.float32)
+    g_ref = jax.grad(lambda x, k: jnp.vdot(_xla(x, k, strides, dilation, padding), ct),
+                     argnums=(0, 1))(x, k)
+    g_out = jax.grad(lambda x, k: jnp.vdot(ours(x, k), ct), argnums=(0, 1))(x, k)
+    for a, b in zip(g_out, g_ref, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+def test_choose_conv_by_shape():
+    pad1 = ((1, 1), (1, 1))
+    assert layers.choose_conv((4, 2, 3, 512), (3, 3, 512, 512), (1, 1), pad1) == "im2col"
+    assert layers.choose_conv((4, 4, 6, 256), (3, 3, 256, 512), (2, 2), pad1) == "im2col"
+    assert layers.choose_conv((4, 4, 6, 256), (3, 3, 256, 256), (1, 1), pad1) == "xla"
+    assert layers.choose_conv((1, 80, 160, 256), (1, 1, 256, 256), (1, 1),
+                              ((0, 0), (0, 0))) == "dot"
+    assert layers.choose_conv((4, 2, 3, 8), (3, 3, 4, 8), (1, 1), pad1, groups=2) == "xla"
+    with layers.conv_method("xla"):
+        assert layers.choose_conv((4, 2, 3, 512), (3, 3, 512, 512), (1, 1), pad1) == "xla"
+    with pytest.raises(ValueError, match="conv method"), layers.conv_method("fast"):
+        pass
+
+
+def test_conv_module_matches_flax_conv_parameters_and_outputs():
+    """Same parameter names, shapes and initial values as nn.Conv, and the same outputs."""
+    x = jax.random.normal(jax.random.key(1), (2, 2, 3, 8))
+    ours = layers.Conv(16, (3, 3), padding=((1, 1), (1, 1)), use_bias=True)
+    ref = nn.Conv(16, (3, 3), padding=((1, 1), (1, 1)), use_bias=True)
+    v_ours = ours.init(jax.random.key(0), x)
+    v_ref = ref.init(jax.random.key(0), x)
+    assert jax.tree.structure(v_ours) == jax.tree.structure(v_ref)
+    for a, b in zip(jax.tree.leaves(v_ours), jax.tree.leaves(v_ref), strict=True):
+        np.testing.assert_array_equal(a, b)
+    v_ref = jax.tree.map(lambda a: a + 0.1, v_ref)
+    np.testing.assert_allclose(ours.apply(v_ref, x), ref.apply(v_ref, x), rtol=1e-5, atol=1e-5)
+
+
+def test_unnamed_conv_keeps_flax_auto_names():
+    class Block(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return layers.conv(4, 3)(layers.conv(4, 1)(x))
+
+    v = Block().init(jax.random.key(0), jnp.zeros((1, 4, 4, 2)))
+    assert sorted(v["params"]) == ["Conv_0", "Conv_1"]
+
+
+def test_conv_bfloat16_compute():
+    x = jax.random.normal(jax.random.key(1), (1, 2, 3, 8))
+    m = layers.Conv(4, (3, 3), padding=((1, 1), (1, 1)), dtype=jnp.bfloat16)
+    v = m.init(jax.random.key(0), x)
+    y = m.apply(v, x)
+    assert y.dtype == jnp.bfloat16
+    assert v["params"]["kernel"].dtype == jnp.float32
+    ref = _xla(x, v["params"]["kernel"], (1, 1), (1, 1), ((1, 1), (1, 1)))
+    np.testing.assert_allclose(y.astype(jnp.float32), ref, rtol=0.05, atol=0.05)
