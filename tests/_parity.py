@@ -15,7 +15,8 @@ import numpy as np
 
 
 def random_variables(net: nn.Module, x, seed: int = 0, dtype=np.float32) -> dict:
-    """Variables of ``net``'s shapes with every leaf random: He-normal kernels, normal biases,
+    """Variables (NumPy) of ``net``'s shapes (``x``: its input or a tuple of inputs), every leaf
+    random: He-normal kernels, normal biases,
     BN scale in [0.5, 1.5], running mean N(0, 0.2²) and running variance in [0.5, 2].
 
     Values are drawn in float32 and then cast to ``dtype``, so float32 and float64 copies of one
@@ -32,9 +33,12 @@ def random_variables(net: nn.Module, x, seed: int = 0, dtype=np.float32) -> dict
             v = rng.uniform(0.5, 2.0, s.shape)
         else:  # biases and running means
             v = rng.normal(0.0, 0.2, s.shape)
-        return jnp.asarray(v.astype(np.float32).astype(dtype))
+        return v.astype(np.float32).astype(dtype)  # NumPy: keeps float64 outside enable_x64
 
-    shapes = jax.eval_shape(net.init, jax.random.key(0), jnp.zeros(x.shape, jnp.float32))
+    inputs = x if isinstance(x, tuple) else (x,)
+    with jax.enable_x64(True):  # a float64 module traces without truncation warnings
+        shapes = jax.eval_shape(net.init, jax.random.key(0),
+                                *(jnp.zeros(a.shape, jnp.float32) for a in inputs))
     return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
@@ -56,3 +60,20 @@ def jax_forwards(net: nn.Module, variables: dict, x) -> tuple:
 
 def max_abs(a, b) -> float:
     return float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+
+
+_TORCH_LEAF = {"kernel": "weight", "scale": "weight", "bias": "bias", "mean": "running_mean",
+               "var": "running_var"}
+
+
+def named_key_map(variables: dict, prefix: str = "") -> dict:
+    """torch state_dict key → (collection, Flax path, transpose?) for a torch module whose
+    submodules carry the Flax module names (``enc1_1.Conv_0.weight`` ↔
+    ``params/enc1_1/Conv_0/kernel``): the layout of the reference modules in these tests."""
+    out = {}
+    for coll in ("params", "batch_stats"):
+        for path, _ in jax.tree_util.tree_flatten_with_path(variables.get(coll, {}))[0]:
+            names = tuple(str(k.key) for k in path)
+            key = prefix + ".".join((*names[:-1], _TORCH_LEAF[names[-1]]))
+            out[key] = (coll, names, names[-1] == "kernel")
+    return out

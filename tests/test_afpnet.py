@@ -1,4 +1,5 @@
-"""AFPNet: shapes at odd sizes (with and without DCRM), the CPPM cascade, LMM, gradients."""
+"""AFPNet: shapes at odd sizes (with and without DCRM), the CPPM cascade, the LMM against a NumPy
+loop, gradients."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from _model_helpers import (
     created_at_odd_size,
     filled_variables,
 )
+from _parity import random_variables
 
 import sfs_jax.models
 import sfs_jax.models.afpnet as afpnet
@@ -103,6 +105,63 @@ def test_lmm_output_follows_the_skip_resolution():
     assert jax.eval_shape(lmm.apply, variables, low, skip).shape == (1, 5, 8, 8)
     with pytest.raises(ValueError, match="integer stride"):
         jax.eval_shape(lmm.apply, variables, low, jnp.ones((1, 4, 8, 6)))
+
+
+def _np_conv1x1(x, p):
+    y = x @ np.asarray(p["kernel"])[0, 0]
+    return y + np.asarray(p["bias"]) if "bias" in p else y
+
+
+def _np_bn_relu(x, p, s, eps=1e-5):
+    return np.maximum((x - s["mean"]) / np.sqrt(s["var"] + eps) * p["scale"] + p["bias"], 0)
+
+
+def _np_conv3x3(x, kernel):
+    h, w = x.shape[1:3]
+    xp = np.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    return sum(xp[:, dy:dy + h, dx:dx + w] @ kernel[dy, dx] for dy in range(3) for dx in range(3))
+
+
+def np_lmm(low, skip, variables, f: int = 2):
+    p, s = variables["params"], variables["batch_stats"]
+    skip = _np_bn_relu(_np_conv1x1(skip, p["skip"]["Conv_0"]), p["skip"]["BatchNorm_0"],
+                       s["skip"]["BatchNorm_0"])
+    q, k = _np_conv1x1(skip, p["query"]), _np_conv1x1(low, p["key"])
+    b, hh, ww, d = q.shape
+    h, w = low.shape[1:3]
+    read = np.zeros((b, hh, ww, low.shape[-1]))
+    for n in range(b):
+        for i in range(hh):
+            for j in range(ww):
+                ci, cj = i // f, j // f
+                cells = [(ci + di, cj + dj) for di in (-1, 0, 1) for dj in (-1, 0, 1)
+                         if 0 <= ci + di < h and 0 <= cj + dj < w]  # outside: not attended
+                logits = np.array([q[n, i, j] @ k[n, y, x] for y, x in cells]) / np.sqrt(d)
+                a = np.exp(logits - logits.max())
+                a /= a.sum()
+                read[n, i, j] = sum(a_ * low[n, y, x] for a_, (y, x) in zip(a, cells,
+                                                                           strict=True))
+    fused = np.concatenate([read, skip], -1)
+    fp = p["fuse"]
+    return _np_bn_relu(_np_conv3x3(fused, np.asarray(fp["Conv_0"]["kernel"])), fp["BatchNorm_0"],
+                       s["fuse"]["BatchNorm_0"])
+
+
+def test_lmm_matches_numpy_loop():
+    """The LMM's values against a NumPy loop: 1×1 projections, the 3×3 neighbourhood of each
+    query's low-resolution cell (out-of-grid cells masked from the softmax), the fuse; random
+    weights and BatchNorm statistics, float64, odd high-resolution height."""
+    lmm = afpnet.LMM(width=8, key_dim=4, dtype=jnp.float64)
+    rng = np.random.default_rng(0)
+    low, skip = rng.normal(size=(2, 3, 4, 8)), rng.normal(size=(2, 5, 8, 6))  # 5 = 2·3 − 1
+    variables = jax.device_get(random_variables(lmm, (low, skip), seed=1, dtype=np.float64))
+    with jax.enable_x64(True):
+        got = jax.device_get(jax.jit(lmm.apply)(variables, low, skip))
+    want = np_lmm(low, skip, variables)
+    assert got.shape == want.shape == (2, 5, 8, 8) and np.abs(want).max() > 0.5
+    # local_window_read takes its attention logits in float32 (preferred_element_type, for bf16
+    # inputs): ~1e-8 relative even in float64, far below what a wrong cell or mask would give.
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.slow

@@ -7,7 +7,7 @@ both FFM attentions (``model.ffm``).
 Parity runs in float64 on both sides (values drawn in float32, so both hold the same numbers):
 a training-mode BatchNorm over a batch of 2 at 1×1 (the attention vectors) amplifies float32
 rounding to ~1e-4, which would hide a real difference of that size. One float32 eval forward
-checks the dtype the library trains in.
+checks the dtype the library trains in, at an odd size.
 """
 
 from __future__ import annotations
@@ -122,13 +122,16 @@ def values_per_channel(tnet, shape) -> dict[str, int]:
     return seen
 
 
-def test_float32_eval_matches_torch():
+def test_float32_eval_matches_torch_at_an_odd_size():
+    """float32, the dtype the library trains in, at 70×90: the 1/32 map (3×3) is not half the
+    1/16 one (5×6), so the context path resizes (nearest, half-pixel) instead of repeating."""
     net = BiSeNet(C, width=WIDTH)
-    x = np.random.default_rng(2).standard_normal(SHAPE).astype(np.float32)
+    x = np.random.default_rng(2).standard_normal((1, 70, 90, 3)).astype(np.float32)
     variables = random_variables(net, x, seed=3)
     ours = jax.device_get(jax.jit(lambda v, x: net.apply(v, x))(variables, x))
     theirs = _torch_forward(tb.load_flax_variables(tb.build_bisenet(C, width=WIDTH), variables),
                             x, False)
+    assert ours[1][1].shape == (1, 5, 6, C)
     for a, b in ((ours[0], theirs[0]), *zip(ours[1], theirs[1], strict=True)):
         assert max_abs(a, b) <= TOL * np.abs(b).max()  # relative to the logits' range
 

@@ -11,7 +11,8 @@ from pathlib import Path
 TESTS = Path(__file__).resolve().parent
 # The modules that use torch; a collection error in any of them fails the whole CI run.
 TORCH_MODULES = ["test_predictor.py", "test_weights.py", "test_erfpspnet.py",
-                 "test_bisenet_parity.py", "test_swiftnet_parity.py", "test_dcrm_grad.py"]
+                 "test_model_values.py", "test_bisenet_parity.py", "test_swiftnet_parity.py",
+                 "test_dcrm_grad.py"]
 
 
 def test_torch_modules_collect_without_torch():

@@ -5,7 +5,8 @@ means, parameter counts. A non-square input whose 1/32 map is 3×5 makes the SPP
 (4, 7), (2, 3) non-trivial (overlapping adaptive-pooling bins, aspect-ratio rounding, bilinear
 resizing both ways).
 
-Float64 on both sides as in ``test_bisenet_parity.py``, plus one float32 eval forward.
+Float64 on both sides as in ``test_bisenet_parity.py``, plus one float32 eval forward at an odd
+size.
 """
 
 from __future__ import annotations
@@ -79,9 +80,10 @@ def test_running_means_update_like_torch(float64_pair):
     assert checked == sum(isinstance(m, torch.nn.BatchNorm2d) for m in p["tnet"].modules()) == 32
 
 
-def test_float32_eval_matches_torch():
+def test_float32_eval_matches_torch_at_an_odd_size():
+    """float32 at 70×90: every stage size is odd or not half the next (70→18→9→5→3 rows)."""
     net = SwiftNet(C, width=WIDTH)
-    x = np.random.default_rng(2).standard_normal((1, 64, 96, 3)).astype(np.float32)
+    x = np.random.default_rng(2).standard_normal((1, 70, 90, 3)).astype(np.float32)
     variables = random_variables(net, x, seed=3)
     ours, _ = jax.device_get(jax.jit(lambda v, x: net.apply(v, x))(variables, x))
     theirs = _torch_forward(ts.load_flax_variables(ts.build_swiftnet(C, width=WIDTH), variables),

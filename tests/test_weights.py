@@ -183,22 +183,27 @@ def _model_shapes(name: str):
 
 
 @pytest.mark.parametrize("name", ["bisenet", "swiftnet"])
-def test_load_into_whole_model_and_apply_pretrained(name, checkpoints, torch_model):
+def test_load_into_whole_model_and_apply_pretrained(name, checkpoints, torch_model, jax_forward):
+    """The ResNet inside a whole model, loaded both ways (``load_backbone_weights`` and the
+    trainer's ``apply_pretrained``), computes torchvision's features; nothing else changes."""
     variables = _model_shapes(name)
     assert weights.find_backbone_paths(variables["params"]) == [("net", "backbone")]
     loaded = weights.load_backbone_weights(variables, checkpoints["npz"])
-    explicit = weights.load_backbone_weights(variables, checkpoints["npz"], ("net", "backbone"))
-    direct = weights.load_torchvision_resnet(checkpoints["npz"], _backbone_shapes())
-    for coll in ("params", "batch_stats"):
-        sub = loaded[coll]["net"]["backbone"]
-        jax.tree.map(np.testing.assert_array_equal, sub, direct[coll])
-        jax.tree.map(np.testing.assert_array_equal, explicit[coll]["net"]["backbone"], sub)
-    assert loaded["params"]["dcrm"] is variables["params"]["dcrm"]  # the rest is untouched
     config = ml_collections.ConfigDict({"name": name, "backbone": "resnet18", "pretrained": ""})
     assert weights.apply_pretrained(variables, config) is variables
     config.pretrained = str(checkpoints["safetensors"])
     applied = weights.apply_pretrained(variables, config)
-    jax.tree.map(np.testing.assert_array_equal, applied["params"]["net"]["backbone"],
-                 direct["params"])
+
+    x = np.random.default_rng(2).standard_normal((1, 3, H, W)).astype(np.float32)
+    with torch.no_grad():
+        want = {k: v.permute(0, 2, 3, 1).numpy() for k, v in
+                torch_model.features(torch.from_numpy(x)).items()}
+    for tree in (loaded, applied):
+        backbone = {c: tree[c]["net"]["backbone"] for c in ("params", "batch_stats")}
+        got = jax_forward(backbone, jnp.asarray(x.transpose(0, 2, 3, 1)))
+        for key in ("s4", "s32", "pre_s16"):
+            assert _rel(got[key], want[key]) <= 1e-4, key
+        assert tree["params"]["dcrm"] is variables["params"]["dcrm"]  # the rest is untouched
+        assert tree["params"]["net"]["backbone"]["conv1"]["kernel"].dtype == jnp.float32
     with pytest.raises(ValueError, match="no params at backbone path 'net/encoder'"):
         weights.load_backbone_weights(variables, checkpoints["npz"], ("net", "encoder"))
