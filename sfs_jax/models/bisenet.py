@@ -5,6 +5,8 @@ the context path refines the backbone's 1/32 and 1/16 stages with attention-refi
 (ARM), adds a global-average context to the 1/32 branch and brings it down to 1/8 by nearest ×2
 upsampling and a 3×3 ConvBNReLU after each merge. The feature-fusion module (FFM) joins both paths;
 the main head predicts at 1/8 and two auxiliary heads supervise the 1/8 and 1/16 context features.
+``ffm`` picks the FFM's channel attention (:data:`FFMS`): the paper's (default) or conv + BN.
+Value parity with a PyTorch BiSeNet V1: ``tests/test_bisenet_parity.py``.
 
 Any input size works: where a stage is not exactly twice the next one (e.g. 250×330 input), the
 coarse map is resized (nearest) to the skip's exact shape instead of repeated ×2.
@@ -49,10 +51,10 @@ class AttentionRefinement(nn.Module):
         return x * nn.sigmoid(a)
 
 
-#: FFM channel attentions: ``'v1'`` the published BiSeNet V1's (global average → 1×1 conv to
-#: C/4 → ReLU → 1×1 conv → sigmoid, no BatchNorm; the default), ``'bn'`` the conv + BatchNorm
-#: attention the widely used PyTorch implementation later moved to (global average → 1×1 conv →
-#: BN → sigmoid).
+#: FFM channel attentions: ``'v1'`` the BiSeNet V1 paper's (global average → 1×1 conv to C/4 →
+#: ReLU → 1×1 conv → sigmoid, no BatchNorm; the default: the published design, and what every
+#: recorded run used), ``'bn'`` the conv + BatchNorm attention the widely used PyTorch
+#: implementation later moved to (global average → 1×1 conv → BN → sigmoid).
 FFMS = ("v1", "bn")
 
 
