@@ -100,12 +100,14 @@ def test_parameter_counts_equal():
     assert n_bn == len(jax.tree.leaves(shapes["batch_stats"])) // 2
 
 
-def test_full_output_is_the_bilinear_upsampling():
-    tnet = ts.build_swiftnet(C, width=WIDTH)
-    full = ts.build_swiftnet(C, width=WIDTH, output="full")
-    full.load_state_dict(tnet.state_dict())
-    x = torch.randn(1, 3, 64, 96)
+def test_full_output_is_the_bilinear_upsampling(float64_pair):
+    """``output='full'`` (what the speed benchmark times) = the native logits upsampled."""
+    tnet = float64_pair["tnet"].eval()
+    x = torch.randn(1, 3, 64, 96, dtype=torch.float64)
     with torch.no_grad():
-        native, up = tnet(x), full(x)
-    assert tuple(up.shape) == (1, C, 64, 96)
+        native = tnet(x)
+        tnet.output = "full"
+        up = tnet(x)
+        tnet.output = "native"
+    assert tuple(native.shape) == (1, C, 16, 24) and tuple(up.shape) == (1, C, 64, 96)
     torch.testing.assert_close(up, ts.upsample(native, (64, 96)))
