@@ -11,13 +11,25 @@ checkpoints saved with a finite value of it compete for "best"). Orbax writes ea
 temporary directory and renames it when complete, and lists only complete step directories, so a
 save interrupted by a crash is never picked up on restore (it is cleaned up on the next start).
 Saving is synchronous by default: when ``save`` returns, the checkpoint is on disk.
+
+Verified: once a step is committed, ``checksums.json`` in its folder records the size and SHA-256
+of every file in it; ``restore`` checks them first. ``restore('last')`` / ``restore('best')`` skip
+a corrupt or incomplete checkpoint (reported on stderr by step, with what is wrong) and take the
+next good one; a checkpoint without ``checksums.json`` (written by an older version, or killed
+between the commit and the manifest) is restored unverified. A failed save (a full disk) removes
+its temporary folder and raises one ``CheckpointError`` line; orbax's own error log is held back.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
 import logging
 import math
-from collections.abc import Mapping
+import shutil
+import sys
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +38,10 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as ocm
 
+from sfs_jax import files
+
 PyTree = Any
+MANIFEST = "checksums.json"
 
 
 class _NoMetricsWarningFilter(logging.Filter):
@@ -38,6 +53,76 @@ class _NoMetricsWarningFilter(logging.Filter):
 
 
 logging.getLogger("absl").addFilter(_NoMetricsWarningFilter())
+
+
+class _DropErrors(logging.Filter):
+    """Held back while a save runs: a failing write makes orbax and its worker threads log the
+    same error hundreds of times; the one ``CheckpointError`` raised afterwards says it once."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno < logging.ERROR
+
+
+@contextlib.contextmanager
+def _quiet_errors() -> Iterator[None]:
+    loggers = [logging.getLogger(n) for n in ("absl", "orbax", "")]
+    dropper = _DropErrors()
+    for lg in loggers:
+        lg.addFilter(dropper)
+    handlers = [h for lg in loggers for h in lg.handlers]
+    for h in handlers:
+        h.addFilter(dropper)
+    try:
+        yield
+    finally:
+        for lg in loggers:
+            lg.removeFilter(dropper)
+        for h in handlers:
+            h.removeFilter(dropper)
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest_of(step_dir: Path) -> dict[str, dict[str, Any]]:
+    return {p.relative_to(step_dir).as_posix(): {"size": p.stat().st_size,
+                                                 "sha256": _file_digest(p)}
+            for p in sorted(step_dir.rglob("*")) if p.is_file() and p.name != MANIFEST}
+
+
+def verify_step_dir(step_dir: str | Path) -> str | None:
+    """What is wrong with a committed checkpoint folder (``None``: matches its manifest, or it has
+    none): missing files, other sizes, other checksums."""
+    step_dir = Path(step_dir)
+    path = step_dir / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        expected = json.loads(path.read_text())["files"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"unreadable {MANIFEST}: {files.os_error_reason(e)}"
+    problems = []
+    for name, want in sorted(expected.items()):
+        f = step_dir / name
+        if not f.is_file():
+            problems.append(f"{name} missing")
+        elif f.stat().st_size != want["size"]:
+            problems.append(f"{name} has {f.stat().st_size} bytes, not {want['size']}")
+        elif _file_digest(f) != want["sha256"]:
+            problems.append(f"{name} checksum differs")
+    if not problems:
+        return None
+    more = f" (+{len(problems) - 3} more)" if len(problems) > 3 else ""
+    return "; ".join(problems[:3]) + more
+
+
+def warn(text: str) -> None:
+    print(f"warning: {text}", file=sys.stderr, flush=True)
 
 
 class CheckpointError(RuntimeError):
@@ -57,6 +142,15 @@ def _json_value(x: Any) -> Any:
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
+
+
+def _reason(e: BaseException) -> str:
+    """One line for a failure deep in orbax / TensorStore: the OS error's path and words if there
+    is one (a full disk, a read-only folder), else the first line of the message."""
+    os_error = files.find_os_error(e)
+    if os_error is not None:
+        return files.error_line(os_error)
+    return files.os_error_reason(e)
 
 
 def _abstract(target: PyTree) -> PyTree:
@@ -94,6 +188,8 @@ class Checkpointer:
         if self.directory.exists() and not self.directory.is_dir():
             raise CheckpointError(f"checkpoint directory {self.directory} is not a directory")
         self.best_metric = best_metric
+        self._async, self._pending = async_save, []
+        self.restored_step: int | None = None
         key = lambda metrics: float(metrics[best_metric])
         policy = ocm.AnyPreservationPolicy([
             ocm.LatestN(n=keep),
@@ -107,7 +203,8 @@ class Checkpointer:
             self._manager = ocp.CheckpointManager(self.directory, options=options,
                                                   item_names=("state", "loader", "info"))
         except Exception as e:  # unreadable directory, a file in the way, ...
-            raise CheckpointError(f"cannot open checkpoint directory {self.directory}: {e}") from e
+            raise CheckpointError(f"cannot open checkpoint directory {self.directory}: "
+                                  f"{_reason(e)}") from None
 
     # -- queries -------------------------------------------------------------------------------
     def latest_step(self) -> int | None:
@@ -140,10 +237,92 @@ class Checkpointer:
             loader=ocp.args.JsonSave(_json_value(dict(loader_state or {}))),
             info=ocp.args.JsonSave(info),
         )
+        if self._pending:
+            self.wait()  # orbax waits for the previous save anyway; record its manifest first
         try:
-            self._manager.save(int(step), args=args, metrics=tracked, force=True)
+            with _quiet_errors():
+                self._manager.save(int(step), args=args, metrics=tracked, force=True)
+                if self._async:
+                    self._pending.append(int(step))
+                else:
+                    self._manager.wait_until_finished()
         except Exception as e:
-            raise CheckpointError(f"cannot save checkpoint {self.step_path(step)}: {e}") from e
+            self._remove_tmp(int(step))
+            raise CheckpointError(f"cannot save checkpoint {self.step_path(step)}: "
+                                  f"{_reason(e)}") from None
+        if not self._async:
+            self._write_manifest(int(step))
+
+    def _write_manifest(self, step: int) -> None:
+        step_dir = self.step_path(step)
+        if step_dir.is_dir():
+            try:
+                files.write_json_atomic(step_dir / MANIFEST, {"step": step,
+                                                              "files": _manifest_of(step_dir)})
+            except OSError as e:
+                raise CheckpointError(f"cannot save checkpoint {step_dir}: "
+                                      f"{files.error_line(e)}") from None
+
+    def _remove_tmp(self, step: int) -> None:
+        """A failed save's temporary folder (``STEP.orbax-checkpoint-tmp*``), and nothing else."""
+        for tmp in self.directory.glob(f"{step}.orbax-checkpoint-tmp*"):
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    # -- verification --------------------------------------------------------------------------
+    def verify(self, step: int) -> str | None:
+        """What is wrong with checkpoint ``step`` (``None`` when it matches its manifest)."""
+        return verify_step_dir(self.step_path(step))
+
+    def _candidates(self, step: int | str) -> list[int]:
+        """The steps ``restore(step)`` tries, best first."""
+        if step == "last":
+            return sorted(self._manager.all_steps(), reverse=True)
+        if step == "best":
+            try:
+                _, ranked = self._manager._sort_checkpoints_by_metrics(self._manager._checkpoints)
+                return [c.step for c in reversed(ranked)]
+            except AttributeError:  # pragma: no cover - another orbax version
+                best = self.best_step()
+                return [] if best is None else [best]
+        return [self._resolve(step)]
+
+    def good_step(self, step: int | str) -> int:
+        """The step ``restore(step)`` would load: for 'last' / 'best' the first candidate that
+        passes :meth:`verify` (each one skipped is reported on stderr); for a number, that step,
+        or ``CheckpointError`` when it is corrupt."""
+        if step not in ("last", "best"):
+            found = self._resolve(step)
+            problem = self.verify(found)
+            if problem:
+                raise CheckpointError(f"checkpoint {self.step_path(found)} is corrupt: {problem}")
+            return found
+        skipped = []
+        for candidate in self._candidates(step):
+            problem = self.verify(candidate)
+            if problem is None:
+                for bad, why in skipped:
+                    warn(f"checkpoint step {bad} in {self.directory} is corrupt ({why}); "
+                          f"using step {candidate}")
+                return candidate
+            skipped.append((candidate, problem))
+        if skipped:
+            raise CheckpointError(
+                f"no good checkpoint in {self.directory}: "
+                + "; ".join(f"step {s}: {why}" for s, why in skipped))
+        return self._resolve(step)  # none at all: the plain 'no checkpoint' message
+
+    def set_aside(self, step: int) -> Path:
+        """Move checkpoint ``step`` out of the way (to ``checkpoints_set_aside/STEP``) so a
+        resumed run can write that step again; returns where it went."""
+        dest = self.directory.parent / f"{self.directory.name}_set_aside" / str(step)
+        n = 1
+        while dest.exists():
+            dest = dest.with_name(f"{step}.{n}")
+            n += 1
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(self.step_path(step)), str(dest))
+        self._manager.reload()
+        return dest
 
     def _resolve(self, step: int | str) -> int:
         if step == "last":
@@ -172,7 +351,7 @@ class Checkpointer:
         on 8 devices restores onto 1 and vice versa. A missing or corrupt checkpoint, or one whose
         tree does not match the target, raises ``CheckpointError`` naming its path.
         """
-        found = self._resolve(step)
+        found = self.good_step(step)
         args = ocp.args.Composite(
             state=ocp.args.StandardRestore(_abstract(target_state)),
             loader=ocp.args.JsonRestore(),
@@ -182,19 +361,29 @@ class Checkpointer:
             out = self._manager.restore(found, args=args)
         except Exception as e:
             raise CheckpointError(
-                f"cannot restore checkpoint {self.step_path(found)}: {type(e).__name__}: {e}"
-            ) from e
+                f"cannot restore checkpoint {self.step_path(found)}: {type(e).__name__}: "
+                f"{_reason(e)}") from e
+        self.restored_step = found
         return out["state"], dict(out["loader"] or {}), dict(out["info"] or {})
 
     # -- lifecycle -----------------------------------------------------------------------------
     def wait(self) -> None:
         """Block until any asynchronous save is on disk (a failed one raises here)."""
         try:
-            self._manager.wait_until_finished()
+            with _quiet_errors():
+                self._manager.wait_until_finished()
         except Exception as e:
-            raise CheckpointError(f"a checkpoint save in {self.directory} failed: {e}") from e
+            for step in self._pending:
+                self._remove_tmp(step)
+            self._pending.clear()
+            raise CheckpointError(f"a checkpoint save in {self.directory} failed: "
+                                  f"{_reason(e)}") from None
+        pending, self._pending = self._pending, []
+        for step in pending:
+            self._write_manifest(step)
 
     def close(self) -> None:
+        self.wait()
         self._manager.close()
 
     def __enter__(self) -> Checkpointer:

@@ -1,13 +1,70 @@
-"""File helpers that never leave a half-written result behind (temp file, then rename)."""
+"""File helpers that never leave a half-written result behind (temp file, then rename), and the
+one way every command reports a file it could not write: one line, path and reason."""
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
+import sys
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
+
+
+class WriteError(OSError):
+    """``path`` could not be written; ``str()`` is one line: the path and the system's reason."""
+
+    def __init__(self, path: str | Path, reason: BaseException | str) -> None:
+        why = reason if isinstance(reason, str) else os_error_reason(reason)
+        super().__init__(getattr(reason, "errno", None), f"cannot write {path}: {why}")
+        self.path, self.reason = Path(path), why
+
+    def __str__(self) -> str:
+        return str(self.strerror)
+
+
+def os_error_reason(e: BaseException) -> str:
+    """The system's words for an error ('No space left on device'), else its first line."""
+    if isinstance(e, OSError) and e.strerror:
+        return str(e.strerror)
+    text = str(e).strip().splitlines()
+    return text[0][:300] if text else type(e).__name__
+
+
+def error_line(e: OSError) -> str:
+    """One line for an ``OSError``: a :class:`WriteError` as it is, others as 'path: reason'."""
+    if isinstance(e, WriteError) or not e.filename:
+        return str(e).splitlines()[0] if str(e) else type(e).__name__
+    return f"{e.filename}: {os_error_reason(e)}"
+
+
+def one_line_errors(main: Callable[..., int]) -> Callable[..., int]:
+    """Wrap a command's ``main``: an ``OSError`` that escapes it (a file that cannot be written or
+    read) is one line on stderr and exit status 1, never a traceback."""
+
+    @functools.wraps(main)
+    def wrapped(*args: Any, **kwargs: Any) -> int:
+        try:
+            return main(*args, **kwargs)
+        except OSError as e:
+            print(f"error: {error_line(e)}", file=sys.stderr)
+            return 1
+
+    return wrapped
+
+
+def find_os_error(e: BaseException) -> OSError | None:
+    """The first ``OSError`` in ``e``'s chain of causes (orbax and TensorStore wrap them)."""
+    seen = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, OSError):
+            return e
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return None
 
 
 def json_safe(value: Any) -> Any:
@@ -24,17 +81,24 @@ def json_safe(value: Any) -> Any:
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` through a temporary file and a rename; a failure raises
+    :class:`WriteError` naming ``path`` and leaves any previous file as it was."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError as e:
+        raise WriteError(path, e) from e
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         Path(tmp).unlink(missing_ok=True)
+        if isinstance(e, OSError):
+            raise WriteError(path, e) from e
         raise
     return path
 
@@ -44,8 +108,11 @@ def write_json_atomic(path: str | Path, obj: Any) -> Path:
 
 
 def append_jsonl(path: str | Path, row: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(json_safe(row), sort_keys=True) + "\n")
+    try:
+        with open(path, "a") as f:
+            f.write(json.dumps(json_safe(row), sort_keys=True) + "\n")
+    except OSError as e:
+        raise WriteError(path, e) from e
 
 
 def truncate_jsonl(path: str | Path, max_step: int) -> None:

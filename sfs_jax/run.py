@@ -16,11 +16,12 @@ from typing import Any
 
 import jax
 import ml_collections
+import numpy as np
 
 from sfs_jax import checkpoint as checkpoint_lib
+from sfs_jax import classes, models, optim, parallel
 from sfs_jax import config as config_lib
 from sfs_jax import data as data_lib
-from sfs_jax import models, optim, parallel
 from sfs_jax import seeds as seeds_lib
 from sfs_jax import step as step_lib
 from sfs_jax.models import layers
@@ -122,6 +123,42 @@ def seed_configs(config: ml_collections.ConfigDict) -> list[ml_collections.Confi
             for k in range(n)]
 
 
+# ----------------------------------------------------------------------------- pre-flight
+
+PREFLIGHT_SAMPLES = 4  # masks read per split
+
+
+def run_splits(config: ml_collections.ConfigDict) -> list[str]:
+    """The splits a training run reads: train, val (validation) and the final ``eval.split``."""
+    return list(dict.fromkeys(["train", "val", str(config.eval.split)]))
+
+
+def preflight(config: ml_collections.ConfigDict, splits: Sequence[str] | None = None) -> None:
+    """Seconds, not hours: before anything compiles, every split the run will read exists and is
+    non-empty, the class table loads, and a few masks of each split (spread over it) hold only
+    known labels. Raises ``data.DatasetError`` / ``ValueError`` / ``FileNotFoundError`` naming
+    the split, file or key."""
+    table = data_lib.class_table(config.data)
+    num_classes = len(table)
+    for split in run_splits(config) if splits is None else splits:
+        try:
+            source = data_lib.build_source(config.data, split)
+        except (data_lib.DatasetError, FileNotFoundError, ValueError) as e:
+            raise type(e)(f"split '{split}' (needed by this run) cannot be read: {e}") from None
+        n = len(source)
+        if n == 0:
+            raise data_lib.DatasetError(f"split '{split}' (needed by this run) has no images")
+        for i in sorted({round(k * (n - 1) / max(PREFLIGHT_SAMPLES - 1, 1))
+                         for k in range(min(PREFLIGHT_SAMPLES, n))}):
+            item = source[i]  # folder sources check the mask's values against the table here
+            labels = np.unique(np.asarray(item["label"]))
+            bad = [int(v) for v in labels if v >= num_classes and v != classes.IGNORE]
+            if bad:
+                raise data_lib.DatasetError(
+                    f"split '{split}': mask of {item.get('name', i)} holds label(s) {bad[:8]} "
+                    f"outside the {num_classes} classes of data.classes")
+
+
 # ----------------------------------------------------------------------------- same experiment
 
 
@@ -178,8 +215,8 @@ def check_same_experiment(workdir: str | Path, config: ml_collections.ConfigDict
 
 def restore_group(ckpts: Sequence[checkpoint_lib.Checkpointer], engine: Any, state: Any,
                   vmapped: bool) -> tuple[Any, list[dict], list[dict], int]:
-    """Restore every seed at the newest step all of them hold (a kill between two seeds' saves
-    leaves them one checkpoint apart)."""
+    """Restore every seed at the newest step all of them hold intact (a kill between two seeds'
+    saves leaves them one checkpoint apart; a corrupt checkpoint is reported and skipped)."""
     common = set(ckpts[0].all_steps())
     for c in ckpts[1:]:
         common &= set(c.all_steps())
@@ -187,7 +224,19 @@ def restore_group(ckpts: Sequence[checkpoint_lib.Checkpointer], engine: Any, sta
         raise checkpoint_lib.CheckpointError(
             "the seed folders share no checkpoint step: "
             + ", ".join(f"{c.directory}: {c.all_steps()}" for c in ckpts))
-    step = max(common)
+    step, skipped = None, []
+    for candidate in sorted(common, reverse=True):
+        problems = [f"{c.step_path(candidate)}: {why}" for c in ckpts
+                    if (why := c.verify(candidate))]
+        if not problems:
+            step = candidate
+            break
+        skipped += problems
+    if step is None:
+        raise checkpoint_lib.CheckpointError("no good checkpoint to resume from: "
+                                             + "; ".join(skipped))
+    for problem in skipped:
+        checkpoint_lib.warn(f"corrupt checkpoint {problem}; resuming from step {step}")
     host = engine.get_state(state)
     restored, loader_states, metas = [], [], []
     for i, c in enumerate(ckpts):

@@ -22,6 +22,7 @@ LAYERS: list[tuple[str, tuple[str, ...], bool]] = [
                  "sfs_jax.losses", "sfs_jax.optim", "sfs_jax.metrics", "sfs_jax.step",
                  "sfs_jax.parallel", "sfs_jax.checkpoint", "sfs_jax.seeds", "sfs_jax.viz",
                  "sfs_jax.timing", "sfs_jax.evaluation", "sfs_jax.workdir_config",
+                 "sfs_jax.workdir_lock",
                  "sfs_jax.models", "sfs_jax.data"), False),
     ("run", ("sfs_jax.run",), False),
     ("cli", ("sfs_jax.cli",), False),

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import ml_collections
 
+from sfs_jax import files
 from sfs_jax.config import apply_overrides, base_config, load_config_file
 
 
@@ -67,6 +68,7 @@ def preview(out: str | Path, num: int = 6, size: Sequence[int] = (192, 256), see
     return out
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     overrides = [a[len("--config."):] for a in argv if a.startswith("--config.")]

@@ -36,6 +36,7 @@ from typing import Any
 
 import jax
 
+from sfs_jax import files
 from sfs_jax.deploy.artifact import (
     ExportError,
     export_stablehlo,
@@ -117,6 +118,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     return p.parse_args(list(argv))
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if args.height < 1 or args.width < 1 or args.batch < 0:
@@ -130,7 +132,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 1
     except Exception as e:  # checkpoint errors and the like: one line, not a traceback
-        print(f"error: {type(e).__name__}: {e}", file=sys.stderr)
+        why = files.error_line(e) if isinstance(e, OSError) else f"{type(e).__name__}: {e}"
+        print(f"error: {why}", file=sys.stderr)
         return 1
     print(json.dumps(report))
     return 0

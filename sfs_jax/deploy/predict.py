@@ -234,6 +234,7 @@ def load_predictor(args: argparse.Namespace) -> Predictor:
     return Predictor.from_workdir(args.workdir, args.checkpoint, policy=args.policy)
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:

@@ -391,6 +391,7 @@ def aggregate(sweep_dir: str | Path, group_by: Sequence[str] | None = None,
     return summary
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sfs_jax.aggregate",
                                 description=__doc__.split("\n")[0])

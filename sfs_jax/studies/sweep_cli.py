@@ -9,6 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from sfs_jax import files
 from sfs_jax.studies import aggregate as aggregate_lib
 from sfs_jax.studies import spec as spec_lib
 from sfs_jax.studies.naming import safe_name
@@ -37,6 +38,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     return p.parse_args(list(argv))
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:

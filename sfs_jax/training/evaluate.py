@@ -8,6 +8,7 @@ read), ``eval_<split>.json`` for any other split, or ``--out``.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -15,7 +16,7 @@ from typing import Any
 
 import jax
 
-from sfs_jax import evaluation, files
+from sfs_jax import evaluation, files, workdir_lock
 from sfs_jax import run as run_lib
 
 
@@ -45,8 +46,19 @@ def evaluate_workdir(workdir: str | Path, *, split: str = "val", checkpoint: str
     """Evaluate a training workdir's checkpoint on ``split`` and write the summary JSON.
 
     Returns the summary and the path written (``out``, else :func:`result_name` in the workdir).
+    Writing into the workdir holds its lock (``workdir_lock``) from the start; a failed write
+    raises ``OSError`` with the computed summary attached as ``.result``.
     """
     workdir = Path(workdir)
+    inside = out is None or Path(out).resolve().is_relative_to(workdir.resolve())
+    lock = inside and workdir.is_dir() and jax.process_index() == 0
+    with workdir_lock.hold(workdir if lock else []):
+        return _evaluate(workdir, split, checkpoint, num_images, overrides, out, progress)
+
+
+def _evaluate(workdir: Path, split: str, checkpoint: str, num_images: int,
+              overrides: Sequence[str], out: str | Path | None, progress: bool
+              ) -> tuple[dict[str, Any], Path]:
     run = run_lib.load_run(workdir, checkpoint=checkpoint, overrides=overrides)
     summary, _ = evaluation.evaluate_split(run.engine, run.state, run.config, split,
                                            run.class_names, num_images=num_images,
@@ -55,10 +67,15 @@ def evaluate_workdir(workdir: str | Path, *, split: str = "val", checkpoint: str
     summary["step"] = int(jax.device_get(run.engine.get_state(run.state).step))
     path = Path(out) if out else workdir / result_name(split, run.config.eval.split)
     if jax.process_index() == 0:
-        files.write_json_atomic(path, summary)
+        try:
+            files.write_json_atomic(path, summary)
+        except OSError as e:
+            e.result = summary  # nothing computed is lost: main prints it
+            raise
     return summary, path
 
 
+@files.one_line_errors
 def main(argv: list[str] | None = None) -> int:
     args = _parse(sys.argv[1:] if argv is None else argv)
     from sfs_jax.checkpoint import CheckpointError
@@ -67,7 +84,14 @@ def main(argv: list[str] | None = None) -> int:
         summary, out = evaluate_workdir(args.workdir, split=args.split,
                                         checkpoint=args.checkpoint, num_images=args.num_images,
                                         overrides=args.set, out=args.out or None)
-    except (FileNotFoundError, KeyError, ValueError, CheckpointError) as e:
+    except OSError as e:
+        if getattr(e, "result", None) is not None:  # computed, not written: print it first
+            print(json.dumps(files.json_safe(e.result)))
+        if isinstance(e, FileNotFoundError):
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        raise
+    except (KeyError, ValueError, CheckpointError, workdir_lock.WorkdirLocked) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
         return 2
     print(f"mIoU {100 * summary['miou']:.2f}% on {summary['num_images']} {args.split} images "

@@ -27,7 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sfs_jax import checkpoint as checkpoint_lib
-from sfs_jax import cli, evaluation, files, parallel, viz
+from sfs_jax import cli, evaluation, files, parallel, viz, workdir_lock
 from sfs_jax import config as config_lib
 from sfs_jax import data as data_lib
 from sfs_jax import run as run_lib
@@ -35,7 +35,7 @@ from sfs_jax import seeds as seeds_lib
 
 
 class TrainingDiverged(RuntimeError):
-    """The loss or the gradients stopped being finite; the last good checkpoint is kept."""
+    """The loss or the gradients stopped being finite; the run stopped without saving."""
 
 
 def run(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
@@ -48,13 +48,14 @@ def run(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
     if len(configs) == 1:
         return run_many(configs, [Path(workdir)])[0]
     workdirs = [Path(workdir) / f"seed={c.seed}" for c in configs]
-    results = run_many(configs, workdirs)
-    mious = [r["miou"] for r in results]
-    summary = {"miou": float(np.mean(mious)), "miou_std": float(np.std(mious, ddof=1)),
-               "num_images": results[0]["num_images"], "seeds": [c.seed for c in configs],
-               "runs": [str(w) for w in workdirs]}
-    if jax.process_index() == 0:
-        files.write_json_atomic(Path(workdir) / "seeds.json", summary)
+    with workdir_lock.hold(workdir if jax.process_index() == 0 else []):
+        results = run_many(configs, workdirs)
+        mious = [r["miou"] for r in results]
+        summary = {"miou": float(np.mean(mious)), "miou_std": float(np.std(mious, ddof=1)),
+                   "num_images": results[0]["num_images"], "seeds": [c.seed for c in configs],
+                   "runs": [str(w) for w in workdirs]}
+        if jax.process_index() == 0:
+            files.write_json_atomic(Path(workdir) / "seeds.json", summary)
     return summary
 
 
@@ -81,7 +82,9 @@ class _Group:
 
 
 def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path]) -> _Group:
-    """Check the configs (same experiment as any run already in the workdirs), then write them."""
+    """Check everything first (keys, the same experiment as any run already in the workdirs,
+    the data the run will read, the seeds' checkpoints agreeing), then write the configs: a
+    refused run changes nothing on disk."""
     for c in configs:
         config_lib.check_keys(c)
     base = configs[0]
@@ -89,14 +92,19 @@ def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence
            for c in configs[1:]):
         raise ValueError("runs trained together may differ only in 'seed'")
     workdirs = [Path(w) for w in workdirs]
+    for c, w in zip(configs, workdirs, strict=True):
+        run_lib.check_same_experiment(w, c)
+    run_lib.preflight(base)
     ckpts = [checkpoint_lib.Checkpointer(w / "checkpoints", keep=base.train.keep)
              for w in workdirs]
+    resumable = [ck.latest_step() is not None for ck in ckpts]
+    if any(resumable) and not all(resumable):
+        raise checkpoint_lib.CheckpointError(
+            "the seeds trained together must all be new or all resume: "
+            + ", ".join(f"{ck.directory}: {ck.all_steps() or 'none'}" for ck in ckpts))
     group = _Group(list(configs), workdirs, ckpts, is_main=jax.process_index() == 0,
                    best=[-1.0] * len(configs), last_val=[None] * len(configs))
     if group.is_main:
-        for c, w, ck in zip(configs, workdirs, ckpts, strict=True):
-            if ck.latest_step() is not None:
-                run_lib.check_same_experiment(w, c)
         for c, w in zip(configs, workdirs, strict=True):
             files.write_text_atomic(w / "config.json", config_lib.to_json(c))
     return group
@@ -109,6 +117,9 @@ def _restore(group: _Group, r: run_lib.Run) -> tuple[Any, int]:
                                                 process_count=jax.process_count())
                      for c in group.configs]
     if not all(ck.latest_step() is not None for ck in group.ckpts):
+        if group.is_main:  # rows of an earlier attempt killed before its first checkpoint
+            for w in group.workdirs:
+                files.truncate_jsonl(w / "metrics.jsonl", 0)
         return r.state, 0
     state, loader_states, metas, start = run_lib.restore_group(group.ckpts, r.engine, r.state,
                                                                group.vmapped)
@@ -116,6 +127,10 @@ def _restore(group: _Group, r: run_lib.Run) -> tuple[Any, int]:
         loader.set_state(ls)
     group.best = [float(m.get("best_miou", -1.0)) for m in metas]
     if group.is_main:
+        for ck in group.ckpts:  # corrupt ones (or one seed's step ahead): written again below
+            for later in [s for s in ck.all_steps() if s > start]:
+                print(f"checkpoint step {later} set aside to {ck.set_aside(later)}",
+                      file=sys.stderr)
         for w in group.workdirs:
             files.truncate_jsonl(w / "metrics.jsonl", start)
         print(f"resuming {', '.join(map(str, group.workdirs))} from step {start}")
@@ -199,12 +214,12 @@ def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int) -> Any:
             done = step + 1
             last = done == tc.steps
             if _due(done, tc.log_every, last):
-                _guard(finite, done, group.workdirs)
                 _log(group, m, done, speed.update(done, images_per_step), bar)
+                _guard(finite, done, group)
             if _due(done, tc.eval_every, last):
                 _validate(group, r, state, done, bar)
             if _due(done, tc.checkpoint_every, last):
-                _guard(finite, done, group.workdirs)
+                _guard(finite, done, group)
                 _save(group, r, state, done)
             bar.update(1)
     finally:
@@ -230,12 +245,21 @@ def _final_eval(group: _Group, r: run_lib.Run, state: Any) -> list[dict]:
 
 def run_many(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path]
              ) -> list[dict]:
-    """Train runs that differ only in their seed together (one run: no vmap, any parallel mode)."""
+    """Train runs that differ only in their seed together (one run: no vmap, any parallel mode).
+
+    Each workdir is locked for the whole run (``workdir_lock``): a second process is refused
+    with ``WorkdirLocked`` before it touches anything."""
+    with workdir_lock.hold(workdirs if jax.process_index() == 0 else []):
+        return _run_locked(configs, workdirs)
+
+
+def _run_locked(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path]
+                ) -> list[dict]:
     group = _open_group(configs, workdirs)
     base = group.base
     r = run_lib.build_run(base, seeds=[c.seed for c in configs] if group.vmapped else None)
     state, start = _restore(group, r)
-    group.writers = [_tensorboard(w) for w in group.workdirs] if group.is_main else []
+    group.writers = [_tensorboard(w, start) for w in group.workdirs] if group.is_main else []
     try:
         state = _train_steps(group, r, state, start)
     finally:
@@ -248,20 +272,36 @@ def run_many(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Pa
     return results
 
 
-def _guard(finite: jax.Array, step: int, workdirs: Sequence[Path]) -> None:
-    if not bool(jax.device_get(finite)):
-        where = ", ".join(str(Path(w) / "checkpoints") for w in workdirs)
-        raise TrainingDiverged(
-            f"loss or gradients became NaN/inf at or before step {step}; stopped without saving, "
-            f"the last good checkpoint in {where} is kept (try a lower train.lr)")
+def _guard(finite: jax.Array, step: int, group: _Group) -> None:
+    """Stop on a non-finite loss or gradient, saying what is on disk: the newest checkpoint (a
+    resume starts there) or that there is none."""
+    if bool(jax.device_get(finite)):
+        return
+    kept = []
+    for ck in group.ckpts:
+        last = ck.latest_step()
+        kept.append(f"step {last} in {ck.directory}" if last is not None
+                    else f"none in {ck.directory}")
+    if all(ck.latest_step() is None for ck in group.ckpts):
+        where = ", ".join(str(ck.directory) for ck in group.ckpts)
+        state = f"no checkpoint was saved ({where} is empty)"
+    else:
+        state = "the newest checkpoint is " + ", ".join(kept)
+    raise TrainingDiverged(
+        f"loss or gradients became NaN/inf at or before step {step}; stopped without saving; "
+        f"{state}; metrics.jsonl holds the steps logged (try a lower train.lr)")
 
 
-def _tensorboard(workdir: Path) -> Any:
+def _tensorboard(workdir: Path, start: int) -> Any:
+    """A TensorBoard writer; on a restart over earlier events, ``purge_step`` makes TensorBoard
+    drop their steps after ``start`` (the resumed run logs them again)."""
     try:
         from tensorboardX import SummaryWriter
     except ImportError:  # pragma: no cover - tensorboardX is a dependency
         return None
-    return SummaryWriter(str(workdir / "tb"))
+    tb = workdir / "tb"
+    earlier = tb.is_dir() and any(tb.glob("events.out.tfevents.*"))
+    return SummaryWriter(str(tb), purge_step=start + 1 if earlier else None)
 
 
 def _scalars(writer: Any, row: dict, step: int) -> None:
@@ -296,13 +336,14 @@ def parse_args(argv: Sequence[str]) -> tuple[ml_collections.ConfigDict, Path]:
     return config, Path(workdir)
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None) -> int:
     config, workdir = parse_args(sys.argv[1:] if argv is None else argv)
     parallel.initialize_distributed()
     try:
         result = run(config, workdir)
     except (TrainingDiverged, data_lib.DatasetError, checkpoint_lib.CheckpointError,
-            FileNotFoundError, ValueError, KeyError) as e:
+            workdir_lock.WorkdirLocked, FileNotFoundError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     print(json.dumps({"workdir": str(workdir), "miou": result["miou"],
