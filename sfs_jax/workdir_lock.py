@@ -23,6 +23,8 @@ import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
+from sfs_jax import files
+
 LOCK_NAME = ".lock"
 
 _held: dict[Path, Lock] = {}  # this process's locks by resolved workdir
@@ -83,15 +85,20 @@ def read_holder(workdir: str | Path) -> str:
 
 def try_acquire(workdir: str | Path) -> Lock | None:
     """The workdir's lock, or ``None`` when another process holds it. Creates the workdir (and
-    the lock file) if needed; an unwritable workdir raises ``OSError``."""
+    the lock file) if needed; an unwritable workdir raises ``files.WriteError``."""
     workdir = Path(workdir).resolve()
     with _guard:
         mine = _held.get(workdir)
         if mine is not None:
             mine._count += 1
             return mine
-        workdir.mkdir(parents=True, exist_ok=True)
-        fd = os.open(workdir / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        if workdir.exists() and not workdir.is_dir():
+            raise files.WriteError(workdir, "a file is in the way (a folder is needed)")
+        try:
+            workdir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(workdir / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as e:
+            raise files.WriteError(workdir / LOCK_NAME, e) from e
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -1,0 +1,81 @@
+"""A network that compiles in a blink, registered as ``tiny_rel``, and the tiny training config
+the reliability tests use (16×16 synthetic scenes, a few steps).
+
+Run as a script it is a command for subprocess tests: ``python tests/_tiny_net.py train|evaluate
+ARGS`` registers the network, then runs that command's ``main``. With ``SFS_TEST_GO_FILE`` set, a
+training waits (holding its workdir) until that file exists before its first step.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import flax.linen as nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _model_helpers import StandInNet  # noqa: E402
+
+from sfs_jax import config as config_lib  # noqa: E402
+from sfs_jax import models  # noqa: E402
+
+
+class TinyNet(StandInNet):
+    """One strided conv: logits at stride 2, no auxiliary heads."""
+
+    @nn.compact
+    def __call__(self, x, train):
+        x = nn.Conv(4, (3, 3), strides=2, dtype=self.dtype)(x)
+        return nn.Conv(self.num_classes, (1, 1), dtype=self.dtype)(nn.relu(x)), ()
+
+
+if "tiny_rel" not in models.MODELS:
+    models.register("tiny_rel")(TinyNet)
+
+TINY = {
+    "model.name": "tiny_rel", "model.dcrm.enabled": False,
+    "data.synthetic_size": (16, 16), "data.crop": (16, 16), "data.synthetic_count": 8,
+    "data.batch_size": 2, "data.scale_range": (1.0, 1.0), "data.flip": 0.0,
+    "train.steps": 4, "train.warmup": 1, "train.log_every": 1, "train.eval_every": 2,
+    "train.checkpoint_every": 2, "train.progress": False, "train.loss": "ce",
+    "eval.num_images": 2, "eval.num_vis": 0,
+}
+
+
+def tiny_config(**overrides):
+    return config_lib.apply_overrides(config_lib.base_config(), {**TINY, **overrides})
+
+
+def tiny_args(**overrides) -> list[str]:
+    """``--config.KEY=VALUE`` arguments of the tiny config (and ``overrides``)."""
+    return [f"--config.{k}={json.dumps(list(v)) if isinstance(v, tuple) else v}"
+            for k, v in {**TINY, **overrides}.items()]
+
+
+def _wait_for_go() -> None:
+    from sfs_jax.training import train
+
+    go = Path(os.environ["SFS_TEST_GO_FILE"])
+    real = train._train_steps
+
+    def waiting(*args, **kwargs):
+        while not go.exists():
+            time.sleep(0.05)
+        return real(*args, **kwargs)
+
+    train._train_steps = waiting
+
+
+if __name__ == "__main__":
+    command, argv = sys.argv[1], sys.argv[2:]
+    if command == "train":
+        from sfs_jax.training import train as tool
+
+        if os.environ.get("SFS_TEST_GO_FILE"):
+            _wait_for_go()
+    else:
+        from sfs_jax.training import evaluate as tool
+    sys.exit(tool.main(argv))

@@ -1,0 +1,145 @@
+"""Verified checkpoints: a checksum manifest per step, corruption found at restore, and the
+fallback to the newest good step (train resume, evaluate --checkpoint last/best)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from _tiny_net import tiny_config
+
+from sfs_jax import checkpoint as checkpoint_lib
+from sfs_jax import run as run_lib
+from sfs_jax.training import evaluate, train
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def data_file(step_dir: Path) -> Path:
+    """The largest file of a step's state: the array data (OCDBT)."""
+    return max((p for p in (step_dir / "state").rglob("*") if p.is_file()),
+               key=lambda p: p.stat().st_size)
+
+
+def overwrite_middle(path: Path, n: int = 4096) -> None:
+    size = path.stat().st_size
+    n = min(n, size // 2)
+    with open(path, "r+b") as f:
+        f.seek((size - n) // 2)
+        f.write(b"\xff" * n)
+
+
+def saved(tmp_path: Path, steps=(1, 2, 3), mious=None) -> checkpoint_lib.Checkpointer:
+    ck = checkpoint_lib.Checkpointer(tmp_path / "checkpoints", keep=3)
+    for i, step in enumerate(steps):
+        ck.save(step, {"w": jnp.full((64, 64), float(step))}, loader_state={"at": step},
+                metrics={"miou": mious[i]} if mious else None)
+    return ck
+
+
+def target():
+    return {"w": jax.ShapeDtypeStruct((64, 64), jnp.float32)}
+
+
+def test_manifest_written_and_corruption_falls_back(tmp_path, capsys):
+    ck = saved(tmp_path)
+    manifest = json.loads((ck.step_path(3) / checkpoint_lib.MANIFEST).read_text())
+    assert manifest["step"] == 3 and any(name.startswith("state/") for name in manifest["files"])
+    assert all(ck.verify(s) is None for s in (1, 2, 3))
+
+    overwrite_middle(data_file(ck.step_path(3)))
+    assert "checksum differs" in ck.verify(3)
+    state, loader, _ = ck.restore("last", target())
+    assert float(state["w"][0, 0]) == 2.0 and loader == {"at": 2} and ck.restored_step == 2
+    assert "checkpoint step 3 in" in capsys.readouterr().err
+    with pytest.raises(checkpoint_lib.CheckpointError, match="3 is corrupt: .*checksum"):
+        ck.restore(3, target())  # an explicit step never silently becomes another
+
+    (ck.step_path(2) / "state" / "_METADATA").unlink()  # incomplete
+    assert "state/_METADATA missing" in ck.verify(2)
+    assert ck.restore("last", target())[1] == {"at": 1}
+    overwrite_middle(data_file(ck.step_path(1)))
+    with pytest.raises(checkpoint_lib.CheckpointError,
+                       match=r"no good checkpoint in .*step 3: .*step 2: .*step 1: "):
+        ck.restore("last", target())
+
+
+def test_best_falls_back_to_the_next_best(tmp_path):
+    ck = saved(tmp_path, mious=[0.2, 0.6, 0.4])
+    assert ck.restore("best", target())[1] == {"at": 2}
+    overwrite_middle(data_file(ck.step_path(2)))
+    assert ck.restore("best", target())[1] == {"at": 3}
+
+
+def test_unverified_old_checkpoint_still_restores(tmp_path):
+    ck = saved(tmp_path, steps=(1,))
+    (ck.step_path(1) / checkpoint_lib.MANIFEST).unlink()  # as written by an older version
+    assert ck.verify(1) is None
+    assert ck.restore("last", target())[1] == {"at": 1}
+
+
+def final_params(workdir: Path, config) -> dict:
+    r = run_lib.build_run(config, abstract=True)
+    state, _, _ = checkpoint_lib.Checkpointer(workdir / "checkpoints").restore("last", r.state)
+    return jax.device_get(state.params)
+
+
+def test_corrupt_latest_resumes_from_previous_and_matches_uninterrupted(tmp_path, capsys):
+    config = tiny_config()
+    train.run(config, tmp_path / "straight")
+    corrupt = tmp_path / "corrupt"
+    train.run(config, corrupt)
+    overwrite_middle(data_file(corrupt / "checkpoints" / "4"))
+
+    # evaluate --checkpoint last: the corrupt step 4 is reported, step 2 evaluated
+    out = tmp_path / "e.json"
+    assert evaluate.main(["--workdir", str(corrupt), "--checkpoint", "last", "--out",
+                          str(out)]) == 0
+    assert json.loads(out.read_text())["step"] == 2
+    assert "checkpoint step 4 in" in capsys.readouterr().err
+
+    train.run(config, corrupt)  # resumes from step 2, the corrupt step 4 set aside
+    err = capsys.readouterr().err
+    assert "corrupt checkpoint" in err and "set aside" in err
+    assert (corrupt / "checkpoints_set_aside" / "4").is_dir()
+    assert checkpoint_lib.Checkpointer(corrupt / "checkpoints").all_steps() == [2, 4]
+    for a, b in zip(jax.tree_util.tree_leaves(final_params(tmp_path / "straight", config)),
+                    jax.tree_util.tree_leaves(final_params(corrupt, config)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rows = [json.loads(line) for line in (corrupt / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4]
+
+
+FILL = """
+import resource, signal, sys
+import jax.numpy as jnp
+import numpy as np
+from sfs_jax import checkpoint
+ck = checkpoint.Checkpointer(sys.argv[1])
+ck.save(1, {"w": jnp.zeros((8, 8))})
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # writes past the limit fail with EFBIG
+resource.setrlimit(resource.RLIMIT_FSIZE, (20000, 20000))
+try:
+    ck.save(2, {"w": jnp.asarray(np.random.default_rng(0).random((256, 256)), jnp.float32)})
+except checkpoint.CheckpointError as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(1)
+"""
+
+
+def test_a_full_disk_during_a_save_is_one_line_and_leaves_no_temporary_folder(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", FILL, str(tmp_path)], capture_output=True,
+                          text=True, timeout=300,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr[-3000:]
+    assert "cannot save checkpoint" in lines[0] and "2" in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["1"]
