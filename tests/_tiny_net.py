@@ -1,9 +1,10 @@
 """A network that compiles in a blink, registered as ``tiny_rel``, and the tiny training config
 the reliability tests use (16×16 synthetic scenes, a few steps).
 
-Run as a script it is a command for subprocess tests: ``python tests/_tiny_net.py train|evaluate
-ARGS`` registers the network, then runs that command's ``main``. With ``SFS_TEST_GO_FILE`` set, a
-training waits (holding its workdir) until that file exists before its first step.
+Run as a script it is a command for subprocess tests: ``python tests/_tiny_net.py
+train|evaluate|predict|export ARGS`` registers the network, then runs that command's ``main``.
+With ``SFS_TEST_GO_FILE`` set, a training waits (holding its workdir) until that file exists
+before its first step.
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ def _wait_for_go() -> None:
     real = train._train_steps
 
     def waiting(*args, **kwargs):
+        Path(f"{go}.ready.{os.getpid()}").touch()
         while not go.exists():
             time.sleep(0.05)
         return real(*args, **kwargs)
@@ -69,13 +71,13 @@ def _wait_for_go() -> None:
     train._train_steps = waiting
 
 
-if __name__ == "__main__":
-    command, argv = sys.argv[1], sys.argv[2:]
-    if command == "train":
-        from sfs_jax.training import train as tool
+TOOLS = {"train": "sfs_jax.training.train", "evaluate": "sfs_jax.training.evaluate",
+         "predict": "sfs_jax.deploy.predict", "export": "sfs_jax.deploy.export"}
 
-        if os.environ.get("SFS_TEST_GO_FILE"):
-            _wait_for_go()
-    else:
-        from sfs_jax.training import evaluate as tool
-    sys.exit(tool.main(argv))
+if __name__ == "__main__":
+    import importlib
+
+    command, argv = sys.argv[1], sys.argv[2:]
+    if command == "train" and os.environ.get("SFS_TEST_GO_FILE"):
+        _wait_for_go()
+    sys.exit(importlib.import_module(TOOLS[command]).main(argv))
