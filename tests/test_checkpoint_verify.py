@@ -23,8 +23,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def data_file(step_dir: Path) -> Path:
-    """The largest file of a step's state: the array data (OCDBT)."""
-    return max((p for p in (step_dir / "state").rglob("*") if p.is_file()),
+    """The largest array data file of a step's state (OCDBT)."""
+    return max((p for p in (step_dir / "state").glob("ocdbt.process_*/d/*") if p.is_file()),
                key=lambda p: p.stat().st_size)
 
 

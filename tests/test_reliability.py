@@ -50,17 +50,22 @@ def test_resume_with_another_config_is_refused_before_any_write(trained, capsys,
     assert snapshot(workdir) == before
 
 
-def test_seed_group_resume_refused_before_any_write(trained, capsys):
+def test_seed_group_resume_refused_before_any_write(trained, tmp_path):
     before = snapshot(trained / "seeds")
     config = tiny_config(**{"train.steps": 4, "train.num_seeds": 2, "train.lr": 0.02})
     with pytest.raises(ValueError, match="train.lr: 0.01 → 0.02"):
         train.run(config, trained / "seeds")
-    # seeds 1 and 2: seed=1 holds a checkpoint, seed=2 is new: refused, nothing written
+    # seeds 1 and 2 where seeds 0 and 1 trained: refused, nothing written
     config = tiny_config(**{"train.steps": 4, "train.num_seeds": 2, "seed": 1})
-    with pytest.raises(checkpoint_lib.CheckpointError, match="all be new or all resume"):
+    with pytest.raises(ValueError, match=r"seeds \[0, 1\].*seed: 0 → 1"):
         train.run(config, trained / "seeds")
+    # a group whose seeds disagree on their checkpoints (one killed before its first save)
+    with pytest.raises(checkpoint_lib.CheckpointError, match="all be new or all resume"):
+        train.run_many([tiny_config(**{"train.steps": 4, "seed": s}) for s in (0, 7)],
+                       [trained / "seeds" / "seed=0", tmp_path / "seed=7"])
     assert snapshot(trained / "seeds") == before
-    assert not (trained / "seeds" / "seed=2" / "config.json").exists()
+    assert not (trained / "seeds" / "seed=2").exists()
+    assert [p.name for p in (tmp_path / "seed=7").iterdir()] == [".lock"]  # taken, then empty
 
 
 def write_folder_split(root: Path, split: str, label: int = 1, n: int = 2) -> None:

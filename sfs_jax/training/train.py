@@ -49,6 +49,7 @@ def run(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
         return run_many(configs, [Path(workdir)])[0]
     workdirs = [Path(workdir) / f"seed={c.seed}" for c in configs]
     with workdir_lock.hold(workdir if jax.process_index() == 0 else []):
+        _check_seed_group(Path(workdir), [c.seed for c in configs])
         results = run_many(configs, workdirs)
         mious = [r["miou"] for r in results]
         summary = {"miou": float(np.mean(mious)), "miou_std": float(np.std(mious, ddof=1)),
@@ -57,6 +58,16 @@ def run(config: ml_collections.ConfigDict, workdir: str | Path) -> dict:
         if jax.process_index() == 0:
             files.write_json_atomic(Path(workdir) / "seeds.json", summary)
     return summary
+
+
+def _check_seed_group(workdir: Path, seeds: list[int]) -> None:
+    """A seed group's folder holds one group: other seeds' runs there are another experiment."""
+    held = sorted(int(p.parent.name.split("=", 1)[1]) for p in workdir.glob("seed=*/config.json")
+                  if p.parent.name.split("=", 1)[1].isdigit())
+    if held and held != sorted(seeds):
+        raise ValueError(f"{workdir} holds the runs of seeds {held}, this group trains seeds "
+                         f"{sorted(seeds)} (seed: {held[0]} → {seeds[0]}, train.num_seeds: "
+                         f"{len(held)} → {len(seeds)}); use a new --workdir or the same seeds")
 
 
 @dataclasses.dataclass
@@ -95,13 +106,15 @@ def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence
     for c, w in zip(configs, workdirs, strict=True):
         run_lib.check_same_experiment(w, c)
     run_lib.preflight(base)
-    ckpts = [checkpoint_lib.Checkpointer(w / "checkpoints", keep=base.train.keep)
-             for w in workdirs]
-    resumable = [ck.latest_step() is not None for ck in ckpts]
-    if any(resumable) and not all(resumable):
+    held = [checkpoint_lib.Checkpointer(w / "checkpoints").all_steps()
+            if (w / "checkpoints").is_dir() else [] for w in workdirs]
+    if any(held) and not all(held):
         raise checkpoint_lib.CheckpointError(
             "the seeds trained together must all be new or all resume: "
-            + ", ".join(f"{ck.directory}: {ck.all_steps() or 'none'}" for ck in ckpts))
+            + ", ".join(f"{w / 'checkpoints'}: {h or 'none'}"
+                        for w, h in zip(workdirs, held, strict=True)))
+    ckpts = [checkpoint_lib.Checkpointer(w / "checkpoints", keep=base.train.keep)
+             for w in workdirs]
     group = _Group(list(configs), workdirs, ckpts, is_main=jax.process_index() == 0,
                    best=[-1.0] * len(configs), last_val=[None] * len(configs))
     if group.is_main:
