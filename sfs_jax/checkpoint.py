@@ -149,7 +149,7 @@ def _reason(e: BaseException) -> str:
     is one (a full disk, a read-only folder), else the first line of the message."""
     os_error = files.find_os_error(e)
     if os_error is not None:
-        return files.error_line(os_error)
+        return files.error_line(os_error) if os_error.filename else files.os_error_reason(os_error)
     return files.os_error_reason(e)
 
 
@@ -255,7 +255,7 @@ class Checkpointer:
 
     def _write_manifest(self, step: int) -> None:
         step_dir = self.step_path(step)
-        if step_dir.is_dir():
+        if jax.process_index() == 0 and step_dir.is_dir():  # one writer on a shared folder
             try:
                 files.write_json_atomic(step_dir / MANIFEST, {"step": step,
                                                               "files": _manifest_of(step_dir)})

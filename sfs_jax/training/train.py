@@ -275,14 +275,25 @@ def _run_locked(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence
     group.writers = [_tensorboard(w, start) for w in group.workdirs] if group.is_main else []
     try:
         state = _train_steps(group, r, state, start)
-    finally:
-        for w in group.writers:
-            if w is not None:
-                w.close()
+    except BaseException:
+        _close_writers(group, quiet=True)  # what failed first is the error to report
+        raise
+    _close_writers(group, quiet=False)
     results = _final_eval(group, r, state)
     for ck in group.ckpts:
         ck.close()
     return results
+
+
+def _close_writers(group: _Group, quiet: bool) -> None:
+    for w, workdir in zip(group.writers, group.workdirs, strict=False):
+        if w is None:
+            continue
+        try:
+            w.close()
+        except OSError as e:
+            if not quiet:
+                raise files.WriteError(workdir / "tb", e) from e
 
 
 def _guard(finite: jax.Array, step: int, group: _Group) -> None:
@@ -321,7 +332,7 @@ def _scalars(writer: Any, row: dict, step: int) -> None:
     if writer is None:
         return
     for key, value in row.items():
-        if key != "step" and value is not None:
+        if key != "step" and value is not None and np.isfinite(value):  # NaN: in metrics.jsonl
             writer.add_scalar(key, value, step)
     writer.flush()
 
