@@ -362,9 +362,9 @@ def parse_args(argv: Sequence[str]) -> tuple[ml_collections.ConfigDict, Path]:
 
 @files.one_line_errors
 def main(argv: Sequence[str] | None = None) -> int:
-    config, workdir = parse_args(sys.argv[1:] if argv is None else argv)
-    parallel.initialize_distributed()
     try:
+        config, workdir = parse_args(sys.argv[1:] if argv is None else argv)
+        parallel.initialize_distributed()
         result = run(config, workdir)
     except (TrainingDiverged, data_lib.DatasetError, checkpoint_lib.CheckpointError,
             workdir_lock.WorkdirLocked, FileNotFoundError, ValueError, KeyError) as e:
