@@ -102,7 +102,7 @@ def test_a_killed_workers_run_is_resumed_by_the_next(sweep_file, tmp_path):
     while not (slow / "progress").is_file():
         assert time.time() < deadline and first.poll() is None, first.stdout.read()
         time.sleep(0.1)
-    assert claim.holder(slow)["pid"] == first.pid
+    assert f"pid {first.pid} " in claim.holder(slow) and claim.held_elsewhere(slow)
     first.send_signal(signal.SIGKILL)
     first.wait(timeout=30)
     assert claim.holder(slow) is None  # the kernel dropped the dead worker's claim
@@ -114,13 +114,16 @@ def test_a_killed_workers_run_is_resumed_by_the_next(sweep_file, tmp_path):
     assert {r["state"] for r in record["runs"] if "bisenet" in r["name"]} == {"done"}
 
 
-def test_a_live_claim_is_respected(tmp_path):
+def test_a_claim_is_held_here_not_elsewhere_and_freed_on_release(tmp_path):
     run = tmp_path / "run"
     held = claim.try_claim(run)
-    assert held is not None and claim.try_claim(run) is None
-    assert claim.holder(run)["pid"] == os.getpid()
+    assert held is not None and f"pid {os.getpid()} " in claim.holder(run)
+    assert not claim.held_elsewhere(run)  # this process's own claim (re-entrant here)
     held.release()
-    assert claim.holder(run) is None and claim.try_claim(run) is not None
+    assert claim.holder(run) is None and not claim.held_elsewhere(run)
+    again = claim.try_claim(run)
+    assert again is not None
+    again.release()
 
 
 def test_emit_slurm_writes_an_array_and_a_dependent_aggregation(sweep_file, tmp_path, capsys):

@@ -15,7 +15,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from sfs_jax import cli
+from sfs_jax import cli, files
 
 
 def _ints(text: str) -> tuple[int, ...]:
@@ -60,6 +60,7 @@ def preview(out: str | Path, num: int = 6, size: Sequence[int] = (192, 256), see
     return out
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     try:

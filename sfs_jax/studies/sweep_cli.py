@@ -9,6 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from sfs_jax import files
 from sfs_jax.studies import aggregate as aggregate_lib
 from sfs_jax.studies import slurm
 from sfs_jax.studies import spec as spec_lib
@@ -82,6 +83,7 @@ def emit_slurm(args: argparse.Namespace, runs: int, sweep_name: str, sweep_dir: 
     return 0
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     try:
