@@ -1,7 +1,9 @@
 """The paper's full recipe on a user's 11-class SFS folder dataset (1280×640 frames).
 
-Layout expected under data.root (see sfs_jax.data): images/<split>/*.png|jpg and masks/<split>/*.png
-(index masks with the 11 SFS class ids, 255 = ignore), splits train / val / test.
+Layout expected under data.root (docs/DATA.md): images/<split>/*.png|jpg and masks/<split>/*.png
+(index masks with the 11 SFS class ids, 255 = ignore), splits train / val / test; the final
+evaluation is on test (eval.split): without a test split pass --config.eval.split=val. An empty
+model.pretrained trains from scratch and says so (the paper starts from ImageNet ResNet-18).
 
     python -m sfs_jax.train --config configs/sfs_paper.py --config.data.root=/data/sfs \
         --config.model.pretrained=/weights/resnet18.pth --workdir runs/bisenet_dcrm
@@ -15,6 +17,8 @@ def get_config():
     c.model.name = "bisenet"
     c.model.dcrm.enabled = True
     c.model.dcrm.pool = 20
+    c.model.scratch_warning = ("the paper's recipe starts from ImageNet ResNet-18 weights "
+                               "(torchvision resnet18): --config.model.pretrained=PATH.pth")
     c.data.source = "folder"
     c.data.root = ""  # set with --config.data.root=/path/to/sfs
     c.data.classes = "sfs"

@@ -26,6 +26,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.name = "bisenet"  # bisenet | swiftnet | afpnet | segnet | erfpspnet | inception_fcn
     c.model.backbone = "resnet18"  # resnet18 | resnet34 (for ResNet-based nets)
     c.model.pretrained = ""  # path to torchvision resnet weights (.pth / .npz / .safetensors)
+    c.model.scratch_warning = ""  # printed as a warning when model.pretrained is empty
     c.model.width = 128  # decoder / context width where the network has one
     c.model.dcrm = ml_collections.ConfigDict()
     c.model.dcrm.enabled = True
@@ -46,6 +47,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.image_dir = "images"  # folder datasets: <root>/<image_dir>/<split>/...
     c.data.mask_dir = "masks"
     c.data.list_file = ""  # folder datasets: optional '<split>.txt' pattern, '{split}' substituted
+    c.data.mask_suffix = ""  # folder datasets: masks named <image name><suffix>, e.g. '_l'
     c.data.mask_format = "index"  # index | color
     c.data.id_map = ""  # JSON {source_id: target_id}; unmapped ids become ignore
     c.data.synthetic_size = (64, 96)  # (h, w) of synthetic scenes

@@ -4,6 +4,8 @@ device → IoU per class and mIoU, for one run or several vmapped seeds."""
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -12,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from sfs_jax import data as data_lib
-from sfs_jax import metrics
+from sfs_jax import files, metrics
 
 
 def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names: list[str], *,
@@ -20,8 +22,9 @@ def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names
                    progress: bool = False) -> tuple[list[dict], list[list[tuple]]]:
     """Evaluate one run, or ``num_seeds`` vmapped runs (``seeds.SeedEngine``), on a split.
 
-    Returns one summary per seed and, per seed, up to ``num_vis`` (image, label, prediction)
-    examples for the picture grid. The confusion matrix stays on the device until the end.
+    Returns one summary per seed and, per seed, up to ``num_vis`` (image, label, prediction,
+    name) examples for the picture grid, spread evenly over the split (:func:`spread`), not its
+    first images. The confusion matrix stays on the device until the end.
     """
     vmapped = num_seeds > 1
     num_classes = len(class_names)
@@ -35,18 +38,23 @@ def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names
     batches = data_lib.eval_batches(config.data, split, process_index=jax.process_index(),
                                     process_count=jax.process_count(), num_images=num_images,
                                     source=source)
+    wanted = set(spread(count, num_vis))
+    position = jax.process_index()  # global index of the next image this process evaluates
     for batch in tqdm(batches, desc=f"eval {split}", disable=not progress, leave=False,
                       unit="batch"):
         cm, pred = engine.eval_step(state, engine.put_batch(batch))
         confusion = confusion + cm
-        if len(examples[0]) < num_vis:
+        take = []
+        for i, name in enumerate(batch["name"]):
+            if name is not None and position in wanted:
+                take.append(i)
+            position += jax.process_count()
+        if take:
             pred = np.asarray(jax.device_get(pred))
             pred = pred if vmapped else pred[None]
-            real = [i for i, name in enumerate(batch["name"]) if name is not None]
-            take = real[: num_vis - len(examples[0])]
             for s in range(num_seeds):
                 examples[s].extend((np.asarray(batch["image"][i]), np.asarray(batch["label"][i]),
-                                    pred[s, i]) for i in take)
+                                    pred[s, i], batch["name"][i]) for i in take)
     cm_host = np.asarray(jax.device_get(confusion)).astype(np.int64)
     cm_host = cm_host if vmapped else cm_host[None]
     seconds = round(time.perf_counter() - start, 3)
@@ -66,3 +74,36 @@ def evaluate_split(engine: Any, state: Any, config: Any, split: str, class_names
                                          num_images=num_images, num_vis=num_vis,
                                          progress=progress)
     return summaries[0], examples[0]
+
+
+def spread(count: int, num: int) -> list[int]:
+    """``num`` indices spread evenly over ``0 … count − 1`` (first and last included), so a
+    picture grid shows the whole split, not its first few (often near-identical) frames."""
+    num = min(int(num), int(count))
+    if num <= 0:
+        return []
+    if num == 1:
+        return [0]
+    return sorted({round(k * (count - 1) / (num - 1)) for k in range(num)})
+
+
+def write_result(path: str | Path, summary: Mapping[str, Any]) -> Path:
+    """Write an evaluation summary as JSON with ``iou`` in class-table order (the keys around
+    it sorted), atomically."""
+    import json
+
+    ordered = {k: summary[k] for k in sorted(summary)}  # json.dumps keeps the iou's order
+    text = json.dumps(files.json_safe(ordered), indent=2) + "\n"
+    return files.write_text_atomic(path, text)
+
+
+def format_table(summary: Mapping[str, Any]) -> str:
+    """The per-class IoU table of a summary, in class-table order, for a terminal."""
+    iou = summary.get("iou", {})
+    width = max([len(n) for n in iou] + [5])
+    lines = [f"{'class':<{width}}  IoU (%)"]
+    for name, value in iou.items():
+        lines.append(f"{name:<{width}}  {'n/a' if value is None else f'{100 * value:7.2f}'}")
+    miou = summary.get("miou")
+    lines.append(f"{'mIoU':<{width}}  {'n/a' if miou is None else f'{100 * miou:7.2f}'}")
+    return "\n".join(lines)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,7 +33,7 @@ from sfs_jax.models import weights as weights_lib
 NEUTRAL_KEYS = frozenset({
     "data.root", "data.num_workers", "data.prefetch", "data.read_threads",
     "train.progress", "train.log_every", "train.eval_every", "train.checkpoint_every",
-    "train.keep", "eval.num_vis",
+    "train.keep", "eval.num_vis", "model.scratch_warning",
 })
 
 
@@ -70,6 +71,14 @@ def _init_state(config: ml_collections.ConfigDict, model: Any, tx: Any, seed: in
     return state
 
 
+def warn_scratch(model_config: Any) -> None:
+    """One line on stderr when a config that expects pretrained weights (its
+    ``model.scratch_warning``) trains from scratch because ``model.pretrained`` is empty."""
+    if model_config.scratch_warning and not str(model_config.pretrained).strip():
+        print(f"warning: model.pretrained is empty, the backbone starts from random weights; "
+              f"{model_config.scratch_warning}", file=sys.stderr)
+
+
 def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None = None,
               abstract: bool = False) -> Run:
     """Model, optimiser, compiled steps and a freshly initialised (possibly pretrained) state.
@@ -92,6 +101,7 @@ def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None 
         states = [jax.eval_shape(functools.partial(_init_state, config, model, tx, s))
                   for s in seeds]
     else:
+        warn_scratch(config.model)
         states = [_init_state(config, model, tx, s) for s in seeds]
     optim.check_head_lr(config.train, states[0].params)
     if len(seeds) == 1:

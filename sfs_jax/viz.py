@@ -38,9 +38,10 @@ def overlay(image: np.ndarray, label: np.ndarray, colors: np.ndarray, alpha: flo
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
-def _save(fig: plt.Figure, out_path: str | Path, dpi: int) -> Path:
+def _save(fig: plt.Figure, out_path: str | Path, dpi: int, layout: bool = True) -> Path:
     """Write ``fig`` (creating the folder) and free it: figures are never left open."""
-    fig.tight_layout()
+    if layout:
+        fig.tight_layout()
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_path, dpi=dpi)
@@ -107,12 +108,31 @@ def plot_class_iou(iou: Mapping[str, float | None], out_path: str | Path,
     return _save(fig, out_path, dpi=110)
 
 
+def class_legend(fig: plt.Figure, names: Sequence[str], colors: np.ndarray,
+                 ncol: int = 4) -> None:
+    """A legend below the panels: one colour patch and ``id name`` per class."""
+    from matplotlib.patches import Patch
+
+    handles = [Patch(facecolor=np.asarray(c) / 255.0, edgecolor="0.4", label=f"{i} {n}")
+               for i, (n, c) in enumerate(zip(names, colors, strict=False))]
+    handles.append(Patch(facecolor=np.array(IGNORE_COLOR) / 255.0, edgecolor="0.4",
+                         label="ignore (255)"))
+    fig.legend(handles=handles, loc="lower center", ncol=min(ncol, len(handles)), fontsize=8,
+               frameon=False)
+
+
 def plot_prediction_grid(images: Sequence[np.ndarray], labels: Sequence[np.ndarray],
                          predictions: Sequence[np.ndarray], colors: np.ndarray,
-                         out_path: str | Path, ignore: int = 255) -> Path:
-    """Rows of image | ground truth | prediction."""
+                         out_path: str | Path, ignore: int = 255,
+                         names: Sequence[str | None] | None = None,
+                         class_names: Sequence[str] | None = None) -> Path:
+    """Rows of image | ground truth | prediction, each row titled with its file ``names``, and a
+    legend of the classes' colours and ``class_names`` below."""
     n = len(images)
-    fig, axes = plt.subplots(n, 3, figsize=(9, 2.6 * n), squeeze=False)
+    legend_rows = 0 if class_names is None else math.ceil((len(class_names) + 1) / 4)
+    legend_in = 0.25 * legend_rows + 0.2 * bool(legend_rows)
+    height = 2.6 * n + legend_in
+    fig, axes = plt.subplots(n, 3, figsize=(9, height), squeeze=False)
     for i in range(n):
         panels = (images[i], colorize(labels[i], colors, ignore), colorize(predictions[i], colors,
                                                                           ignore))
@@ -122,4 +142,71 @@ def plot_prediction_grid(images: Sequence[np.ndarray], labels: Sequence[np.ndarr
             axes[i, j].set_axis_off()
             if i == 0:
                 axes[i, j].set_title(title)
-    return _save(fig, out_path, dpi=100)
+        if names is not None and names[i]:
+            axes[i, 0].text(0, -0.04, str(names[i]), transform=axes[i, 0].transAxes,
+                            fontsize=8, va="top", ha="left")
+    if class_names is not None:
+        class_legend(fig, class_names, colors)
+        fig.tight_layout(rect=(0, legend_in / height, 1, 1))
+    return _save(fig, out_path, dpi=100, layout=class_names is None)
+
+
+def legend_strip(ids: np.ndarray, names: Sequence[str], colors: np.ndarray, width: int,
+                 ignore: int = 255) -> np.ndarray:
+    """An RGB uint8 strip ``width`` wide listing the classes present in ``ids`` (colour box, name,
+    share of the frame), to put under an overlay."""
+    import cv2
+
+    counts = np.bincount(np.asarray(ids).ravel(), minlength=256)[: len(names)]
+    present = [int(c) for c in np.argsort(-counts) if counts[c] > 0]
+    total = max(int(counts.sum()), 1)
+    scale = max(0.35, min(1.0, width / 1280))
+    line_h = int(round(22 * scale)) + 4
+    shares = [100 * counts[c] / total for c in present]
+    entries = [f"{names[c]} {f'{v:.0f}%' if v >= 1 else '<1%'}"
+               for c, v in zip(present, shares, strict=True)]
+    item_w = max((cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, 1)[0][0]
+                  for t in entries), default=0) + line_h + 12
+    per_row = max(1, width // max(item_w, 1))
+    rows = max(1, math.ceil(len(entries) / per_row))
+    strip = np.full((rows * line_h + 4, width, 3), 255, np.uint8)
+    for k, (c, text) in enumerate(zip(present, entries, strict=True)):
+        r, col = divmod(k, per_row)
+        x, y = 4 + col * item_w, 2 + r * line_h
+        box = line_h - 6
+        cv2.rectangle(strip, (x, y + 2), (x + box, y + 2 + box),
+                      tuple(int(v) for v in colors[c]), -1)
+        cv2.rectangle(strip, (x, y + 2), (x + box, y + 2 + box), (90, 90, 90), 1)
+        cv2.putText(strip, text, (x + box + 5, y + box), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
+                    (0, 0, 0), 1, cv2.LINE_AA)
+    return strip
+
+
+def with_legend(rgb: np.ndarray, ids: np.ndarray, names: Sequence[str],
+                colors: np.ndarray) -> np.ndarray:
+    """``rgb`` (an overlay) with :func:`legend_strip` of its classes stacked below."""
+    return np.concatenate([rgb, legend_strip(ids, names, colors, rgb.shape[1])], axis=0)
+
+
+def write_eval_pictures(plots: str | Path, result: Mapping, examples: Sequence[tuple],
+                        table: object, metrics_path: str | Path | None = None,
+                        tag: str = "") -> list[Path]:
+    """The pictures of one evaluation in ``plots``: per-class IoU bars, the prediction grid of
+    ``examples`` ((image, label, prediction[, name]) tuples) and, with ``metrics_path``, the
+    training curves. ``tag`` ('_test') keeps another split's pictures apart."""
+    plots = Path(plots)
+    out = []
+    if metrics_path is not None:
+        out.append(plot_training_curves(metrics_path, plots / "training_curves.png"))
+    miou = result.get("miou")
+    title = (f"{result.get('split', '')} IoU per class"
+             + (f" (mIoU {100 * miou:.1f}%)" if miou is not None else ""))
+    out.append(plot_class_iou(result["iou"], plots / f"class_iou{tag}.png",
+                              colors=table.colors, title=title))
+    if examples:
+        out.append(plot_prediction_grid(
+            [e[0] for e in examples], [e[1] for e in examples], [e[2] for e in examples],
+            table.colors, plots / f"predictions{tag}.png",
+            names=[e[3] if len(e) > 3 else None for e in examples],
+            class_names=table.names))
+    return out

@@ -81,8 +81,10 @@ def test_folder_with_a_corrupt_file_and_a_video(tmp_path, capsys):
     last = json.loads(captured.out.strip().splitlines()[-1])
     assert last["frames"] == 7 and last["failed"] == 1 and last["model_fps"] > 0
     for i in range(2):
-        for sub, ext in (("masks", "png"), ("overlays", "jpg"), ("traversability", "png")):
+        for sub, ext in (("masks", "png"), ("traversability", "png")):
             assert video_lib.read_image(out / sub / f"frame{i}.{ext}").shape == (*SIZE, 3)
+        over = video_lib.read_image(out / "overlays" / f"frame{i}.jpg")  # legend strip below
+        assert over.shape[1:] == (SIZE[1], 3) and over.shape[0] > SIZE[0]
         ids = video_lib.read_image(out / "ids" / f"frame{i}.png")[..., 0]
         np.testing.assert_array_equal(ids, tiny_predictor().predict(images[i]))
     info = video_lib.video_info(out / "videos" / "clip_overlay.mp4")

@@ -46,6 +46,9 @@ __all__ = ["SOURCES", "DatasetError", "FolderSource", "SyntheticSource", "build_
 def class_table(data_config: Any) -> ClassTable:
     """The class table of ``data.classes``; CamVid with the default 'sfs' uses CamVid's table."""
     spec = data_config.classes
+    if not str(spec).strip():
+        raise ValueError("data.classes is empty (set data.classes to 'sfs', 'camvid' or a "
+                         ".json/.yaml class table, see docs/DATA.md)")
     if data_config.source == "camvid" and spec == "sfs":
         return CAMVID_CLASSES
     return get_class_table(spec)
@@ -66,8 +69,18 @@ def build_source(data_config: Any, split: str):
     return SOURCES[kind](data_config, split, class_table(data_config))
 
 
+def reject_root(data_config: Any) -> None:
+    """Sources that read no files refuse a set ``data.root`` rather than silently ignore it."""
+    if str(data_config.root).strip():
+        raise ValueError(f"data.root is set ({data_config.root!r}) but data.source is "
+                         f"'{data_config.source}', which reads no files: set "
+                         f"data.source=folder (or camvid) to train on that folder, or leave "
+                         f"data.root empty")
+
+
 @register_source("synthetic")
 def _synthetic(data_config: Any, split: str, table: ClassTable) -> SyntheticSource:
+    reject_root(data_config)
     if split not in ("train", "val", "test"):
         raise ValueError(f"synthetic scenes have splits train/val/test, not '{split}'")
     count = int(data_config.synthetic_count)
@@ -88,7 +101,7 @@ def _folder(data_config: Any, split: str, table: ClassTable) -> FolderSource:
         data_config.root, split_name(data_config, split), table,
         image_dir=data_config.image_dir, mask_dir=data_config.mask_dir,
         list_file=data_config.list_file, mask_format=data_config.mask_format,
-        id_map=parse_id_map(data_config.id_map, len(table)))
+        id_map=parse_id_map(data_config.id_map, len(table)), mask_suffix=data_config.mask_suffix)
 
 
 def __getattr__(name: str):

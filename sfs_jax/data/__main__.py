@@ -1,6 +1,7 @@
 """``python -m sfs_jax.data {check, preview, bench}``.
 
-  check    scan a split, print counts, sizes, pixel shares and every problem (exit 1 on problems)
+  check    scan every split (train, val, test; --split X for one), print counts, sizes, pixel
+           shares and every problem, one line each (exit 1 on problems)
   preview  draw a few synthetic scenes next to their colour-coded labels
   bench    loader throughput (images/s) with the training augmentation per worker count
 
@@ -67,6 +68,22 @@ def preview(out: str | Path, num: int = 6, size: Sequence[int] = (192, 256), see
     return out
 
 
+def check(config: ml_collections.ConfigDict, split: str, limit: int = 0) -> int:
+    """``check``: every split (or the listed ones); any error is one line, never a traceback."""
+    from sfs_jax.data.check import check_splits
+
+    splits = (["train", "val", "test"] if split == "all"
+              else [s.strip() for s in split.split(",") if s.strip()])
+    required = {"train", "val", str(config.eval.split)}  # what training reads
+    try:
+        text, problems = check_splits(config.data, splits, required, limit=limit)
+    except (ValueError, KeyError, FileNotFoundError) as e:  # a bad class table, id map, source
+        print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
+        return 2
+    print(text)
+    return 1 if problems else 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     overrides = [a[len("--config."):] for a in argv if a.startswith("--config.")]
@@ -78,7 +95,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         p = sub.add_parser(name)
         p.add_argument("--config", default=None, help="Python config file (get_config())")
         if name == "check":
-            p.add_argument("--split", default="train")
+            p.add_argument("--split", default="all",
+                           help="train | val | test | a list 'train,val' | all (default)")
             p.add_argument("--limit", type=int, default=0, help="scan only the first N items")
         elif name == "bench":
             p.add_argument("--workers", default="0,1,2", help="comma-separated worker counts")
@@ -98,11 +116,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
     if args.command == "check":
-        from sfs_jax.data.check import scan
-
-        report = scan(config.data, args.split, limit=args.limit)
-        print(report.format())
-        return 0 if report.ok else 1
+        return check(config, args.split, args.limit)
     if args.command == "preview":
         path = preview(args.out, args.num, _ints(args.size), args.seed)
         print(f"wrote {path}")

@@ -8,13 +8,21 @@ the class table. It also counts images, image sizes and the pixel share of every
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from sfs_jax.classes import IGNORE, ClassTable
-from sfs_jax.data.sources import DatasetError, FolderSource, camvid_pairs, folder_pairs
+from sfs_jax.data.sources import (
+    DatasetError,
+    FolderSource,
+    camvid_pairs,
+    check_root,
+    folder_pairs,
+)
 
 
 @dataclass
@@ -52,10 +60,45 @@ class Report:
         return "\n".join(lines)
 
 
+def _pairs(data_config: Any, split: str) -> tuple[list, list[str], str, Any]:
+    """``(pairs, problems, mask_format, id_map)`` of a folder or CamVid split."""
+    from sfs_jax.data import class_table, split_name
+    from sfs_jax.data.sources import camvid_id_map, parse_id_map
+
+    kind, name, root = data_config.source, split_name(data_config, split), data_config.root
+    if kind == "camvid":
+        pairs, problems = camvid_pairs(root, name)
+        return pairs, problems, "index", camvid_id_map()
+    if kind == "folder":
+        pairs, problems = folder_pairs(
+            root, name, image_dir=data_config.image_dir, mask_dir=data_config.mask_dir,
+            list_file=data_config.list_file, mask_suffix=data_config.mask_suffix)
+        id_map = parse_id_map(data_config.id_map, len(class_table(data_config)))
+        return pairs, problems, data_config.mask_format, id_map
+    raise ValueError(f"data.source must be synthetic|folder|camvid, got '{kind}'")
+
+
+def split_missing(data_config: Any, split: str) -> str:
+    """Why a folder/CamVid split is absent as a whole (no split folder or list file), else ''."""
+    from sfs_jax.data import split_name
+
+    root, name = Path(str(data_config.root)), split_name(data_config, split)
+    if data_config.source not in ("folder", "camvid") or not str(data_config.root).strip() \
+            or not root.is_dir():
+        return ""
+    if data_config.source == "camvid":
+        path = root / f"{name}.txt"
+    elif data_config.list_file:
+        path = Path(data_config.list_file.replace("{split}", name))
+        path = root / path if not path.is_absolute() and (root / path).is_file() else path
+    else:
+        path = root / data_config.image_dir / name
+    return "" if path.exists() else f"no {path}"
+
+
 def scan(data_config: Any, split: str, limit: int = 0) -> Report:
     """Read every item of ``split`` (the first ``limit`` when > 0) and collect the problems."""
-    from sfs_jax.data import build_source, class_table, split_name
-    from sfs_jax.data.sources import camvid_id_map, parse_id_map
+    from sfs_jax.data import build_source, class_table
 
     kind = data_config.source
     table = class_table(data_config)
@@ -63,20 +106,8 @@ def scan(data_config: Any, split: str, limit: int = 0) -> Report:
     if kind == "synthetic":
         source = build_source(data_config, split)
     else:
-        name, root = split_name(data_config, split), data_config.root
         try:
-            if kind == "camvid":
-                pairs, problems = camvid_pairs(root, name)
-                id_map, fmt = camvid_id_map(), "index"
-            elif kind == "folder":
-                pairs, problems = folder_pairs(
-                    root, name, image_dir=data_config.image_dir,
-                    mask_dir=data_config.mask_dir,
-                    list_file=data_config.list_file)
-                fmt = data_config.mask_format
-                id_map = parse_id_map(data_config.id_map, len(table))
-            else:
-                raise ValueError(f"data.source must be synthetic|folder|camvid, got '{kind}'")
+            pairs, problems, fmt, id_map = _pairs(data_config, split)
         except ValueError as e:
             report.problems.append(str(e))
             return report
@@ -84,7 +115,7 @@ def scan(data_config: Any, split: str, limit: int = 0) -> Report:
         if not pairs:
             return report
         source = FolderSource(pairs, table, mask_format=fmt, id_map=id_map,
-                              name=f"{kind}/{name}")
+                              name=f"{kind}/{split}")
     n = len(source) if limit <= 0 else min(limit, len(source))
     for i in range(n):
         try:
@@ -98,3 +129,30 @@ def scan(data_config: Any, split: str, limit: int = 0) -> Report:
         report.pixels[: len(table)] += counts[: len(table)]
         report.pixels[-1] += counts[IGNORE]
     return report
+
+
+def check_splits(data_config: Any, splits: Sequence[str], required: Sequence[str],
+                 limit: int = 0) -> tuple[str, int]:
+    """Scan every split; an absent split outside ``required`` is one note, not a problem.
+
+    Returns the text to print and the number of problems.
+    """
+    if data_config.source in ("folder", "camvid"):
+        root_problems = check_root(data_config.root)
+        if root_problems:  # one line, not one per split
+            return f"PROBLEMS (1):\n  {root_problems[0]}", 1
+    blocks, total, checked = [], 0, []
+    for split in splits:
+        missing = split_missing(data_config, split)
+        if missing and split not in required:
+            blocks.append(f"split '{split}': not present ({missing}); skipped, it is needed only "
+                          f"as eval.split or with 'evaluate --split {split}'")
+            continue
+        report = scan(data_config, split, limit=limit)
+        blocks.append(report.format())
+        total += len(report.problems)
+        checked.append(split)
+    names = ", ".join(checked)
+    blocks.append(f"{total} problem(s) in splits {names}" if total
+                  else f"no problems found in splits {names}")
+    return "\n\n".join(blocks), total

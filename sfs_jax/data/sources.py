@@ -101,21 +101,87 @@ def _files_by_key(folder: Path, exts: Sequence[str]) -> tuple[dict[str, Path], l
     return files, problems
 
 
-def pairs_from_stems(image_dir: str | Path, mask_dir: str | Path) -> tuple[list[Pair], list[str]]:
-    """Pairs images and masks whose paths below the two folders match up to the extension."""
+def pairs_from_stems(image_dir: str | Path, mask_dir: str | Path,
+                     mask_suffix: str = "") -> tuple[list[Pair], list[str]]:
+    """Pairs images and masks whose paths below the two folders match up to the extension, the
+    mask's name ending in ``mask_suffix`` (``N.jpg`` ↔ ``N_l.png`` with ``'_l'``).
+
+    The two folders may be one (``data.image_dir == data.mask_dir``) when ``mask_suffix`` tells
+    masks from images. Unpaired files that a different suffix would pair become one hint line.
+    """
     image_dir, mask_dir = Path(image_dir), Path(mask_dir)
-    problems = [f"directory not found: {d}" for d in (image_dir, mask_dir) if not d.is_dir()]
+    problems = [f"directory not found: {d}" for d in dict.fromkeys((image_dir, mask_dir))
+                if not d.is_dir()]
     if problems:
         return [], problems
     images, p1 = _files_by_key(image_dir, IMAGE_EXTS)
-    masks, p2 = _files_by_key(mask_dir, IMAGE_EXTS)
+    masks, p2 = _files_by_key(mask_dir, IMAGE_EXTS) if mask_dir != image_dir else (images, [])
     problems = p1 + p2
-    problems += [f"image without mask: {images[k]}" for k in sorted(images.keys() - masks.keys())]
-    problems += [f"mask without image: {masks[k]}" for k in sorted(masks.keys() - images.keys())]
-    pairs = [Pair(images[k], masks[k], Path(k).name) for k in sorted(images.keys() & masks.keys())]
+    if mask_dir == image_dir:
+        if not mask_suffix:
+            return [], [f"images and masks share the folder {image_dir}: set data.mask_suffix "
+                        f"(masks named <image name><suffix>, e.g. '_l')"
+                        + _same_folder_hint(images)]
+        masks = {k: v for k, v in images.items() if k.endswith(mask_suffix)}
+        images = {k: v for k, v in images.items() if not k.endswith(mask_suffix)}
+    by_image = {k[: len(k) - len(mask_suffix)]: v for k, v in masks.items()
+                if k.endswith(mask_suffix)}
+    lone_images = sorted(images.keys() - by_image.keys())
+    lone_masks = sorted([k + mask_suffix for k in by_image.keys() - images.keys()]
+                        + [k for k in masks if not k.endswith(mask_suffix)])
+    hint, lone_images, lone_masks = _suffix_hint(images, masks, lone_images, lone_masks,
+                                                 mask_suffix)
+    problems += [hint] if hint else []
+    problems += [f"image without mask: {images[k]}" for k in lone_images]
+    problems += [f"mask without image: {masks[k]}" for k in lone_masks]
+    pairs = [Pair(images[k], by_image[k], Path(k).name)
+             for k in sorted(images.keys() & by_image.keys())]
     if not images and not masks:
         problems.append(f"no images found in {image_dir}")
     return pairs, problems
+
+
+def _suffix_hint(images: Mapping[str, Path], masks: Mapping[str, Path], lone_images: list[str],
+                 lone_masks: list[str], mask_suffix: str) -> tuple[str, list[str], list[str]]:
+    """One line when unpaired masks (``lone_masks``: keys as on disk) are named
+    ``<image key><s>`` for one other suffix ``s``; the files it explains leave the lists."""
+    if not lone_images or not lone_masks:
+        return "", lone_images, lone_masks
+    wanted = set(lone_images)
+    found: dict[str, list[tuple[str, str]]] = {}
+    for m in lone_masks:
+        for cut in range(len(m), 0, -1):
+            if m[:cut] in wanted:
+                found.setdefault(m[cut:], []).append((m[:cut], m))
+                break
+    if not found:
+        return "", lone_images, lone_masks
+    suffix, hits = max(found.items(), key=lambda kv: len(kv[1]))
+    image_key, mask_key = hits[0]
+    fix = (f"set data.mask_suffix={suffix}" if suffix
+           else "leave data.mask_suffix empty (masks share the image's name)")
+    expected = f" named <image name>{mask_suffix}" if mask_suffix else ""
+    hint = (f"{len(hits)} image(s) have no mask{expected} but one named <image name>{suffix} "
+            f"(e.g. {images[image_key]} and {masks[mask_key]}): {fix}")
+    explained_images = {i for i, _ in hits}
+    explained_masks = {m for _, m in hits}
+    return (hint, [k for k in lone_images if k not in explained_images],
+            [k for k in lone_masks if k not in explained_masks])
+
+
+def _same_folder_hint(files: Mapping[str, Path]) -> str:
+    """'; the masks look named <name>_l' when one suffix pairs most files of a shared folder."""
+    keys = set(files)
+    counts: dict[str, int] = {}
+    for k in keys:
+        for cut in range(len(k) - 1, 0, -1):
+            if k[:cut] in keys:
+                counts[k[cut:]] = counts.get(k[cut:], 0) + 1
+                break
+    if not counts:
+        return ""
+    suffix = max(counts, key=counts.get)
+    return f"; the masks look named <image name>{suffix}: set data.mask_suffix={suffix}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -136,6 +202,8 @@ def read_mask(path: str | Path, mask_format: str) -> np.ndarray:
         with Image.open(path) as im:
             if mask_format == "color":
                 return np.asarray(im.convert("RGB"))
+            if im.mode == "LA":  # grey + alpha: the grey values are the ids
+                return np.asarray(im.getchannel("L"))
             if im.mode in ("RGB", "RGBA"):
                 rgb = np.asarray(im.convert("RGB"))
                 if (rgb[..., 0] == rgb[..., 1]).all() and (rgb[..., 0] == rgb[..., 2]).all():
@@ -312,23 +380,44 @@ class FolderSource:
                 f"mask_format={self.decode.mask_format!r}, first={str(first)!r})")
 
 
+def check_root(root: str | Path, what: str = "dataset root") -> list[str]:
+    """``[]`` for an existing folder, else the one problem: empty (never the current folder) or
+    not found, with "(set data.root)"."""
+    if not str(root).strip():
+        return ["data.root is empty (set data.root to the dataset folder)"]
+    if not Path(root).is_dir():
+        return [f"{what} not found: '{root}' (set data.root)"]
+    return []
+
+
 def folder_pairs(root: str | Path, split: str, *, image_dir: str = "images",
-                 mask_dir: str = "masks", list_file: str = "") -> tuple[list[Pair], list[str]]:
+                 mask_dir: str = "masks", list_file: str = "", mask_suffix: str = ""
+                 ) -> tuple[list[Pair], list[str]]:
     """Pairs of a folder dataset's split: by list file (``{split}`` substituted) or by stems."""
+    problems = check_root(root)
+    if problems:
+        return [], problems
     root = Path(root)
-    if not str(root) or not root.is_dir():
-        return [], [f"dataset root not found: '{root}' (set data.root)"]
     if list_file:
         return pairs_from_list(root, list_file.replace("{split}", split))
-    return pairs_from_stems(root / image_dir / split, root / mask_dir / split)
+    pairs, problems = pairs_from_stems(root / image_dir / split, root / mask_dir / split,
+                                       mask_suffix)
+    if any(p.startswith("directory not found") for p in problems):
+        held = sorted(p.name for p in root.iterdir() if p.is_dir())[:8]
+        problems.append(f"a folder dataset reads <data.root>/<data.image_dir>/<split> and "
+                        f"<data.root>/<data.mask_dir>/<split> (image_dir={image_dir!r}, "
+                        f"mask_dir={mask_dir!r}, split {split!r}); {root} holds the folders "
+                        f"{held or 'none'}")
+    return pairs, problems
 
 
 def folder_source(root: str | Path, split: str, table: ClassTable, *, image_dir: str = "images",
                   mask_dir: str = "masks", list_file: str = "", mask_format: str = "index",
-                  id_map: Mapping[int, int] | None = None) -> FolderSource:
+                  id_map: Mapping[int, int] | None = None, mask_suffix: str = ""
+                  ) -> FolderSource:
     """A folder dataset's split; raises one ``DatasetError`` listing every pairing problem."""
     pairs, problems = folder_pairs(root, split, image_dir=image_dir, mask_dir=mask_dir,
-                                   list_file=list_file)
+                                   list_file=list_file, mask_suffix=mask_suffix)
     if problems:
         raise _problem_error(f"folder dataset {root} split '{split}'", problems)
     return FolderSource(pairs, table, mask_format=mask_format, id_map=id_map,
@@ -347,9 +436,10 @@ def _resolve_camvid(root: Path, text: str) -> Path:
 
 
 def camvid_pairs(root: str | Path, split: str) -> tuple[list[Pair], list[str]]:
+    problems = check_root(root, "CamVid root")
+    if problems:
+        return [], problems
     root = Path(root)
-    if not str(root) or not root.is_dir():
-        return [], [f"CamVid root not found: '{root}' (set data.root)"]
     return pairs_from_list(root, root / f"{split}.txt", resolve=_resolve_camvid)
 
 

@@ -7,9 +7,11 @@ default ``configs/traversability.yaml``), ``--resize H W`` (run the network at H
 ``--bands``, ``--save-ids``; ``--bench H W [--runs N]`` times the predictor on a synthetic frame.
 
 Writes under ``--out``: ``masks/NAME.png`` (colour-coded classes), ``overlays/NAME.jpg`` (mask on
-the frame), ``traversability/NAME.png`` (red / amber / green), ``ids/NAME.png`` (raw class ids,
-with ``--save-ids``), ``videos/NAME_overlay.mp4`` (per video), ``summaries.json`` (the
-traversability summary of every image, a list per video) and ``report.json``. It prints the
+the frame, with a legend of the classes in view and their share below it),
+``traversability/NAME.png`` (red / amber / green), ``ids/NAME.png`` (raw class ids, with
+``--save-ids``), ``videos/NAME_overlay.mp4`` (per video), ``summaries.json`` (the traversability
+summary of every image, a list per video) and ``report.json`` (``inputs`` counts every input
+given, missing and unreadable ones included: ``inputs = succeeded + failed``). It prints the
 achieved FPS (model time and end to end). Unreadable inputs are reported and skipped; the command
 then ends with exit code 1 after listing them.
 """
@@ -100,10 +102,13 @@ class Timer:
         return ids
 
 
-def _render(frame_bgr: np.ndarray, ids: np.ndarray, tmap: np.ndarray, colors: np.ndarray,
+def _render(frame_bgr: np.ndarray, ids: np.ndarray, tmap: np.ndarray, table: Any,
             alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mask, overlay (with a legend of the classes in view below it) and traversability view."""
     rgb = frame_bgr[..., ::-1]
-    return viz.colorize(ids, colors), viz.overlay(rgb, ids, colors, alpha), trav.render(tmap)
+    over = viz.with_legend(viz.overlay(rgb, ids, table.colors, alpha), ids, table.names,
+                           table.colors)
+    return viz.colorize(ids, table.colors), over, trav.render(tmap)
 
 
 def process_image(predictor: Predictor, timer: Timer, path: Path, name: str, out: Path,
@@ -111,7 +116,7 @@ def process_image(predictor: Predictor, timer: Timer, path: Path, name: str, out
     frame = video_lib.read_image(path, color="bgr")
     ids = timer.predict(predictor, frame, args.resize)
     tmap = predictor.traversability(ids)
-    mask, over, tview = _render(frame, ids, tmap, predictor.class_table.colors, args.alpha)
+    mask, over, tview = _render(frame, ids, tmap, predictor.class_table, args.alpha)
     video_lib.write_image(out / "masks" / f"{name}.png", mask)
     video_lib.write_image(out / "overlays" / f"{name}.jpg", over)
     video_lib.write_image(out / "traversability" / f"{name}.png", tview)
@@ -202,6 +207,23 @@ def bench(predictor: Predictor, height: int, width: int, runs: int, resize: Any)
             "resize_to": predictor.resize_to if resize is None else list(resize)}
 
 
+def make_report(paths: Sequence[Path], not_found: Sequence[tuple[str, str]],
+                failed: Sequence[tuple[str, str]], timer: Timer, wall: float,
+                policy: str) -> dict[str, Any]:
+    """``report.json``: every input given counts (``inputs`` = ``succeeded`` + ``failed``): the
+    files found, plus each argument that gave none (missing file, empty folder, glob without
+    match); ``failures`` names each failed input and why."""
+    failures = [*not_found, *failed]
+    return {
+        "inputs": len(paths) + len(not_found), "succeeded": len(paths) - len(failed),
+        "failed": len(failures), "frames": timer.frames,
+        "model_fps": timer.frames / timer.model_s if timer.model_s else None,
+        "end_to_end_fps": timer.frames / wall if timer.frames and wall > 0 else None,
+        "compile_s": timer.compile_s, "policy": policy,
+        "failures": [{"input": p, "error": why} for p, why in failures],
+    }
+
+
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m sfs_jax.predict",
                                 description=__doc__.split("\n")[0],
@@ -247,14 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     paths, failures = collect_inputs(args.inputs)
     summaries, more, timer, wall = run_inputs(predictor, paths, out, args)
+    report = make_report(paths, failures, more, timer, wall, predictor.policy.source)
     failures += more
-    report = {
-        "inputs": len(paths), "frames": timer.frames, "failed": len(failures),
-        "model_fps": timer.frames / timer.model_s if timer.model_s else None,
-        "end_to_end_fps": timer.frames / wall if timer.frames and wall > 0 else None,
-        "compile_s": timer.compile_s, "policy": predictor.policy.source,
-        "failures": [{"input": p, "error": why} for p, why in failures],
-    }
     out.mkdir(parents=True, exist_ok=True)
     files.write_json_atomic(out / "summaries.json", _round(summaries))
     files.write_json_atomic(out / "report.json", report)
@@ -265,7 +281,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"failed ({len(failures)}):", file=sys.stderr)
         for p, why in failures:
             print(f"  {p}: {why}", file=sys.stderr)
-    print(json.dumps({k: report[k] for k in ("frames", "failed", "model_fps", "end_to_end_fps")}))
+    print(json.dumps({k: report[k] for k in ("inputs", "succeeded", "failed", "frames", "model_fps",
+                                             "end_to_end_fps")}))
     return 1 if failures else 0
 
 

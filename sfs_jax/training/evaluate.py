@@ -2,7 +2,9 @@
 
 ``python -m sfs_jax.evaluate --workdir DIR [--split val|test] [--checkpoint best|last|STEP]`` writes
 ``eval.json`` in the workdir for the run's own evaluation split (``eval.split``, which the sweeps
-read), ``eval_<split>.json`` for any other split, or ``--out``.
+read), ``eval_<split>.json`` for any other split, or ``--out``, and prints the per-class IoU table.
+``--plots`` redraws the workdir's pictures for that split (``plots/class_iou.png``,
+``plots/predictions.png`` and the training curves; ``_<split>`` added for another split).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from typing import Any
 
 import jax
 
-from sfs_jax import evaluation, files
+from sfs_jax import evaluation, viz
 from sfs_jax import run as run_lib
 
 
@@ -27,6 +29,8 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--num-images", type=int, default=0, help="0 = the whole split")
     p.add_argument("--out", default="", help="output JSON (default: WORKDIR/eval.json for the "
                    "run's own eval split, WORKDIR/eval_<split>.json for another split)")
+    p.add_argument("--plots", action="store_true", help="redraw the plots for this split "
+                   "(eval.num_vis examples spread over the split, with a class legend)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="config override, e.g. data.root=/path (repeatable)")
     return p.parse_args(argv)
@@ -40,23 +44,36 @@ def result_name(split: str, own_split: str) -> str:
 
 def evaluate_workdir(workdir: str | Path, *, split: str = "val", checkpoint: str = "best",
                      num_images: int = 0, overrides: Sequence[str] = (),
-                     out: str | Path | None = None, progress: bool = True
-                     ) -> tuple[dict[str, Any], Path]:
-    """Evaluate a training workdir's checkpoint on ``split`` and write the summary JSON.
+                     out: str | Path | None = None, progress: bool = True,
+                     plots: bool = False) -> tuple[dict[str, Any], Path]:
+    """Evaluate a training workdir's checkpoint on ``split`` and write the summary JSON
+    (``iou`` in class-table order); ``plots`` redraws the pictures (:func:`redraw_plots`).
 
     Returns the summary and the path written (``out``, else :func:`result_name` in the workdir).
     """
     workdir = Path(workdir)
     run = run_lib.load_run(workdir, checkpoint=checkpoint, overrides=overrides)
-    summary, _ = evaluation.evaluate_split(run.engine, run.state, run.config, split,
-                                           run.class_names, num_images=num_images,
-                                           progress=progress)
+    summary, examples = evaluation.evaluate_split(
+        run.engine, run.state, run.config, split, run.class_names, num_images=num_images,
+        num_vis=int(run.config.eval.num_vis) if plots else 0, progress=progress)
     summary["checkpoint"] = checkpoint
     summary["step"] = int(jax.device_get(run.engine.get_state(run.state).step))
     path = Path(out) if out else workdir / result_name(split, run.config.eval.split)
     if jax.process_index() == 0:
-        files.write_json_atomic(path, summary)
+        evaluation.write_result(path, summary)
+        if plots:
+            redraw_plots(workdir, summary, examples, run)
     return summary, path
+
+
+def redraw_plots(workdir: Path, summary: dict[str, Any], examples: list, run: Any) -> list[Path]:
+    """The workdir's pictures of this evaluation: the run's own split under the training's names,
+    another split with ``_<split>`` added."""
+    split = summary["split"]
+    tag = "" if split == run.config.eval.split else f"_{split}"
+    metrics = workdir / "metrics.jsonl"
+    return viz.write_eval_pictures(workdir / "plots", summary, examples, run.class_table,
+                                   metrics_path=metrics if metrics.is_file() else None, tag=tag)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -66,10 +83,12 @@ def main(argv: list[str] | None = None) -> int:
     try:
         summary, out = evaluate_workdir(args.workdir, split=args.split,
                                         checkpoint=args.checkpoint, num_images=args.num_images,
-                                        overrides=args.set, out=args.out or None)
+                                        overrides=args.set, out=args.out or None,
+                                        plots=args.plots)
     except (FileNotFoundError, KeyError, ValueError, CheckpointError) as e:
         print(f"error: {e.args[0] if isinstance(e, KeyError) else e}", file=sys.stderr)
         return 2
+    print(evaluation.format_table(summary))
     print(f"mIoU {100 * summary['miou']:.2f}% on {summary['num_images']} {args.split} images "
           f"(checkpoint {args.checkpoint}, step {summary['step']}) → {out}")
     return 0

@@ -223,7 +223,7 @@ def _final_eval(group: _Group, r: run_lib.Run, state: Any) -> list[dict]:
         result.update(step=int(base.train.steps), checkpoint="last")
         if group.is_main:
             _write_pictures(w, result, vis, r.class_table)
-            files.write_json_atomic(w / "eval.json", result)
+            evaluation.write_result(w / "eval.json", result)
             print(f"final {base.eval.split} mIoU {100 * result['miou']:.2f}% → {w / 'eval.json'}")
     return results
 
@@ -274,14 +274,8 @@ def _scalars(writer: Any, row: dict, step: int) -> None:
 
 
 def _write_pictures(workdir: Path, result: dict, examples: list, table: Any) -> None:
-    plots = workdir / "plots"
-    viz.plot_training_curves(workdir / "metrics.jsonl", plots / "training_curves.png")
-    viz.plot_class_iou(result["iou"], plots / "class_iou.png", colors=table.colors,
-                       title=f"{result['split']} IoU per class (mIoU {100 * result['miou']:.1f}%)")
-    if examples:
-        viz.plot_prediction_grid([e[0] for e in examples], [e[1] for e in examples],
-                                 [e[2] for e in examples], table.colors,
-                                 plots / "predictions.png")
+    viz.write_eval_pictures(workdir / "plots", result, examples, table,
+                            metrics_path=workdir / "metrics.jsonl")
 
 
 def parse_args(argv: Sequence[str]) -> tuple[ml_collections.ConfigDict, Path]:
