@@ -23,7 +23,8 @@ def _write(root: Path, name: str, image: np.ndarray | None, mask: np.ndarray | N
 
 
 def _args(root, *extra):
-    return ["check", "--config.data.source=folder", f"--config.data.root={root}", *extra]
+    split = [] if "--split" in extra else ["--split", "train"]
+    return ["check", "--config.data.source=folder", f"--config.data.root={root}", *split, *extra]
 
 
 def test_check_good_dataset(tmp_path, capsys):

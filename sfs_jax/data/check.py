@@ -148,6 +148,12 @@ def check_splits(data_config: Any, splits: Sequence[str], required: Sequence[str
             blocks.append(f"split '{split}': not present ({missing}); skipped, it is needed only "
                           f"as eval.split or with 'evaluate --split {split}'")
             continue
+        if missing:
+            blocks.append(f"split '{split}': PROBLEM: not present ({missing}), but training "
+                          f"reads it (train, validation on val, the final eval.split): add "
+                          f"it, or point data.{split}_split / eval.split at a split you have")
+            total += 1
+            continue
         report = scan(data_config, split, limit=limit)
         blocks.append(report.format())
         total += len(report.problems)

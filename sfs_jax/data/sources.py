@@ -402,12 +402,11 @@ def folder_pairs(root: str | Path, split: str, *, image_dir: str = "images",
         return pairs_from_list(root, list_file.replace("{split}", split))
     pairs, problems = pairs_from_stems(root / image_dir / split, root / mask_dir / split,
                                        mask_suffix)
-    if any(p.startswith("directory not found") for p in problems):
+    if problems and problems[0].startswith("directory not found"):
         held = sorted(p.name for p in root.iterdir() if p.is_dir())[:8]
-        problems.append(f"a folder dataset reads <data.root>/<data.image_dir>/<split> and "
-                        f"<data.root>/<data.mask_dir>/<split> (image_dir={image_dir!r}, "
-                        f"mask_dir={mask_dir!r}, split {split!r}); {root} holds the folders "
-                        f"{held or 'none'}")
+        problems[0] += (f" (a folder dataset reads <data.root>/<data.image_dir>/<split> and "
+                        f"<data.root>/<data.mask_dir>/<split>; {root} holds the folders "
+                        f"{held or 'none'})")
     return pairs, problems
 
 

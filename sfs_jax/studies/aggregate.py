@@ -147,7 +147,8 @@ def load_results(sweep_dir: str | Path, split: str | None = None
 
 
 def class_order(done: Sequence[RunResult]) -> tuple[str, ...]:
-    """The classes in their table's index order (eval.json stores them sorted by name).
+    """The classes in their table's index order (eval.json files written before the class-order
+    fix store them sorted by name).
 
     The table comes from the runs' ``data.classes``; names it does not know follow in the order
     the eval files list them.
