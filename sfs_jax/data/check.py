@@ -93,7 +93,10 @@ def split_missing(data_config: Any, split: str) -> str:
         path = root / path if not path.is_absolute() and (root / path).is_file() else path
     else:
         path = root / data_config.image_dir / name
-    return "" if path.exists() else f"no {path}"
+    if path.exists():
+        return ""
+    held = sorted(p.name for p in root.iterdir() if p.is_dir())[:8]
+    return f"no {path}; {root} holds the folders {held or 'none'}"
 
 
 def scan(data_config: Any, split: str, limit: int = 0) -> Report:
@@ -153,6 +156,7 @@ def check_splits(data_config: Any, splits: Sequence[str], required: Sequence[str
                           f"reads it (train, validation on val, the final eval.split): add "
                           f"it, or point data.{split}_split / eval.split at a split you have")
             total += 1
+            checked.append(split)
             continue
         report = scan(data_config, split, limit=limit)
         blocks.append(report.format())

@@ -49,7 +49,8 @@ class SyntheticSource:
         if table.names != SFS_CLASSES.names:
             raise ValueError(f"data.classes: synthetic scenes are labelled with the "
                              f"{len(SFS_CLASSES)} SFS classes {SFS_CLASSES.names}; the class "
-                             f"table '{table.name}' has {table.names}")
+                             f"table '{table.name}' has {table.names}; for your own data "
+                             f"set data.source=folder and data.root (docs/DATA.md)")
         if split not in SPLIT_OFFSETS:
             raise ValueError(f"unknown split '{split}' for synthetic scenes "
                              f"({list(SPLIT_OFFSETS)})")
