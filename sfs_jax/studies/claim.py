@@ -5,8 +5,9 @@ same list of runs; a worker trains a run only while it holds that run's claim: t
 of :mod:`sfs_jax.workdir_lock` (``fcntl.flock``) on ``RUN_WORKDIR/.claim``, a sibling of the
 ``.lock`` the training itself holds, so a ``--subprocess`` child can still take that one. The
 kernel drops the lock when its holder exits or is killed, so a dead worker never blocks a run: the
-next worker to reach it claims it and the trainer resumes it from its checkpoint. Every claim is appended to ``RUN_WORKDIR/claims.jsonl``
-(pid, host, time) when its holder starts training it, which tells afterwards who trained what.
+next worker to reach it claims it and the trainer resumes it from its checkpoint. Every claim is
+appended to ``RUN_WORKDIR/claims.jsonl`` (pid, host, time) when its holder starts training it,
+which tells afterwards who trained what.
 
 On a cluster filesystem flock must be coherent across nodes (Lustre with ``flock`` mounts, NFS v4,
 GPFS); a scheduler's job array with ``--index`` gives each run to one task and needs no claims.
