@@ -30,6 +30,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from sfs_jax.models import dcrm_tiled
 from sfs_jax.models.layers import ConvBNReLU, Dtype, resize
 
 FILTERS = ("dynamic", "static")
@@ -98,6 +99,9 @@ class DCRM(nn.Module):
     hidden: Sequence[int] = (32,)
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
+    #: Rows per band of the tiled computation (:mod:`sfs_jax.models.dcrm_tiled`); ``None``
+    #: chooses by size (untiled where the filter tensor is small), ``0`` never tiles.
+    tile: int | None = None
 
     @nn.compact
     def __call__(self, z: jax.Array, train: bool = False) -> jax.Array:
@@ -106,6 +110,8 @@ class DCRM(nn.Module):
             raise ValueError(f"DCRM expects {c} classes in the last axis, got shape {z.shape}")
         if self.filter not in FILTERS:
             raise ValueError(f"DCRM filter must be one of {FILTERS}, got '{self.filter}'")
+        if dcrm_tiled.use_tiles(z.shape, self.tile, self.dtype):
+            return dcrm_tiled.tiled_dcrm(self, z, train, self.tile)
         x = z.astype(self.dtype)
         p = pudf_pool(x, int(self.pool), self.upsample)
         if self.filter == "dynamic":
