@@ -12,8 +12,7 @@ Cases (vanilla BiSeNet R18, 11 classes, random weights shared by both frameworks
   reference implementation's ``OhemCELoss``.
 - ``eval_1x640x1280``: the inference forward (logits upsampled to the input size). Ours takes the
   uint8 image (normalisation inside), PyTorch gets the normalised float tensor; PyTorch runs under
-  ``torch.inference_mode()``. With ``--folded`` ours is also timed with BatchNorm folded into the
-  convolutions (:mod:`sfs_jax.benchmarks.inference`).
+  ``torch.inference_mode()``.
 
 Each round times every variant once, in an order that rotates from round to round, so that load
 from other processes falls on all of them alike; the figures are medians over rounds. With
@@ -177,16 +176,15 @@ def rotate_rounds(fns: dict[str, Callable[[], Any]], rounds: int, warmup: int = 
     return times
 
 
-def build_case(torch: Any, kind: str, b: int, h: int, w: int, *, baseline: bool, folded: bool
+def build_case(torch: Any, kind: str, b: int, h: int, w: int, *, baseline: bool
                ) -> dict[str, Callable[[], Any]]:
-    from sfs_jax import models
+    from sfs_jax import models, optim
     from sfs_jax import step as step_lib
     from sfs_jax.benchmarks import torch_bisenet
     from sfs_jax.models.layers import normalize_images
 
     cfg = train_config()
     model = models.create_from_config(cfg.model, NUM_CLASSES)
-    from sfs_jax import optim
 
     state = step_lib.create_train_state(jax.random.key(0), model,
                                         optim.make_optimizer(cfg.train), (1, h, w, 3))
@@ -212,11 +210,6 @@ def build_case(torch: Any, kind: str, b: int, h: int, w: int, *, baseline: bool,
         fns["jax"] = jax_eval(apply, state.variables, x)
         if baseline:
             fns["jax_xla_conv"] = jax_eval(apply, state.variables, x, "xla")
-        if folded:
-            from sfs_jax.benchmarks import inference
-
-            fapply, fvars = inference.folded_apply(model, state.variables)
-            fns["jax_folded"] = jax_eval(fapply, fvars, x)
         fns["torch"] = torch_eval(torch, net, t_images)
     return fns
 
@@ -230,8 +223,6 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--baseline", action="store_true",
                    help="also time ours with XLA's convolution everywhere (before the fix)")
-    p.add_argument("--folded", action="store_true",
-                   help="also time the eval forward with BatchNorm folded into the convolutions")
     args = p.parse_args(list(argv))
     args.cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     unknown = [c for c in args.cases if c not in CASES]
@@ -257,7 +248,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     for name in args.cases:
         kind, b, h, w = CASES[name]
-        fns = build_case(torch, kind, b, h, w, baseline=args.baseline, folded=args.folded)
+        fns = build_case(torch, kind, b, h, w, baseline=args.baseline)
         times = rotate_rounds(fns, args.rounds, args.warmup)
         med = {k: statistics.median(v) for k, v in times.items()}
         row = {"median_ms": {k: round(v, 2) for k, v in med.items()},
