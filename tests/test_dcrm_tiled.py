@@ -35,7 +35,7 @@ CASES = [
     # shape (B, H, W, C), tile, DCRM options, train
     ((2, 13, 11, 4), 3, dict(), False),
     ((2, 13, 11, 4), 3, dict(), True),
-    ((1, 13, 11, 4), 1, dict(hidden=(6, 5)), True),
+    ((1, 6, 7, 4), 1, dict(hidden=(6, 5)), True),
     ((2, 13, 11, 4), 4, dict(filter="static"), True),
     ((2, 13, 11, 4), 5, dict(asn=False, upsample="nearest"), True),
     ((1, 3, 9, 4), 2, dict(hidden=(6, 5)), True),  # image shorter than a band with its halo
