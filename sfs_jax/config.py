@@ -27,9 +27,11 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.backbone = "resnet18"  # resnet18 | resnet34 (for ResNet-based nets)
     c.model.pretrained = ""  # path to torchvision resnet weights (.pth / .npz / .safetensors)
     c.model.width = 128  # decoder / context width where the network has one
+    c.model.init_from = ""  # a trained workdir: start from its best checkpoint (DCRM stays fresh)
     c.model.dcrm = ml_collections.ConfigDict()
     c.model.dcrm.enabled = True
-    c.model.dcrm.filter = "dynamic"  # dynamic | static
+    c.model.dcrm.filter = "dynamic"  # dynamic | conv (Table 2: k×k conv, no pooling) | static
+    c.model.dcrm.conv_kernel = 3  # filter='conv': k of the k×k convolution on the scores
     c.model.dcrm.asn = True
     c.model.dcrm.pool = 20  # max-pool window = stride S
     c.model.dcrm.upsample = "bilinear"  # bilinear | nearest
@@ -37,7 +39,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.model.dcrm.hidden = (32,)  # widths of the 3x3 ConvBNReLU layers of the filter generator
 
     c.data = ml_collections.ConfigDict()
-    c.data.source = "synthetic"  # synthetic | folder | camvid
+    c.data.source = "synthetic"  # synthetic | synthetic_stream (unbounded train) | folder | camvid
     c.data.root = ""  # folder datasets and CamVid
     c.data.classes = "sfs"  # sfs | camvid | path to a JSON/YAML class table
     c.data.train_split = "train"
@@ -49,7 +51,9 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.mask_format = "index"  # index | color
     c.data.id_map = ""  # JSON {source_id: target_id}; unmapped ids become ignore
     c.data.synthetic_size = (64, 96)  # (h, w) of synthetic scenes
-    c.data.synthetic_count = 64  # scenes in the synthetic train split (val/test get a quarter)
+    # synthetic train scenes (val/test get a quarter); with data.source='synthetic_stream' the
+    # train split is unbounded and val/test hold synthetic_count scenes each
+    c.data.synthetic_count = 64
     c.data.synthetic_seed = 0  # fixes the synthetic dataset independently of the training seed
     c.data.eval_size = ()  # () = full resolution; (h, w) resizes evaluation images
     c.data.train_resize = ()  # optional (h, w) every training image is resized to before augmenting
@@ -70,6 +74,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.power = 0.9
     c.train.warmup = 20
     c.train.head_lr_mult = 1.0  # learning-rate multiplier for non-backbone parameters
+    c.train.trainable = "all"  # all | dcrm (the probe: frozen net in inference mode, DCRM learns)
     c.train.loss = "ohem"  # ohem | ce
     c.train.ohem_thresh = 0.7
     c.train.ohem_min_kept_div = 16

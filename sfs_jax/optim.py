@@ -100,4 +100,19 @@ def make_optimizer(train_config: Mapping[str, Any],
     if head_mult != 1.0:
         head_mask = lambda p: jax.tree_util.tree_map(lambda b: not b, backbone_mask(p))
         parts.append(optax.masked(optax.scale(head_mult), head_mask))
-    return optax.chain(*parts)
+    tx = optax.chain(*parts)
+    trainable = str(train_config.get("trainable", "all"))
+    if trainable not in TRAINABLE:
+        raise ValueError(f"train.trainable must be one of {TRAINABLE}, got '{trainable}'")
+    if trainable == "dcrm":  # the probe: every other parameter gets no update, not even decay
+        tx = optax.multi_transform({"train": tx, "frozen": optax.set_to_zero()}, dcrm_labels)
+    return tx
+
+
+TRAINABLE = ("all", "dcrm")
+
+
+def dcrm_labels(params: PyTree) -> PyTree:
+    """'train' for DCRM's parameters (a path component named 'dcrm'), 'frozen' for the rest."""
+    return jax.tree_util.tree_map_with_path(
+        lambda p, _: "train" if "dcrm" in _path_names(p) else "frozen", params)

@@ -67,7 +67,31 @@ def _init_state(config: ml_collections.ConfigDict, model: Any, tx: Any, seed: in
         loaded = weights_lib.apply_pretrained(
             {"params": state.params, "batch_stats": state.batch_stats}, config.model)
         state = state.replace(params=loaded["params"], batch_stats=loaded["batch_stats"])
+    if config.model.init_from:
+        state = init_from_workdir(state, config.model.init_from)
     return state
+
+
+def init_from_workdir(state: Any, workdir: str | Path) -> Any:
+    """``state`` with every parameter and BatchNorm statistic that the trained ``workdir``'s best
+    checkpoint holds (same path, same shape) taken from it; only DCRM's may be missing there."""
+    trained = jax.device_get(load_run(workdir).state)
+    out = {}
+    for part in ("params", "batch_stats"):
+        source = {jax.tree_util.keystr(k): v
+                  for k, v in jax.tree_util.tree_leaves_with_path(getattr(trained, part))}
+
+        def take(path, leaf, source=source, part=part):
+            key = jax.tree_util.keystr(path)
+            if key in source and source[key].shape == leaf.shape:
+                return source[key]
+            if "'dcrm'" not in key:
+                raise ValueError(f"model.init_from: {workdir} has no {part}{key} of shape "
+                                 f"{leaf.shape}: not the same network")
+            return leaf
+
+        out[part] = jax.tree_util.tree_map_with_path(take, getattr(state, part))
+    return state.replace(**out)
 
 
 def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None = None,
@@ -84,16 +108,19 @@ def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None 
     num_classes = len(table)
     axis_name = parallel.batch_norm_axis(config.parallel)
     model = models.create_from_config(config.model, num_classes, axis_name=axis_name,
-                                      dtype=compute_dtype(config.train))
+                                      dtype=compute_dtype(config.train),
+                                      freeze_net=config.train.trainable == "dcrm")
     tx = optim.make_optimizer(config.train)
     seeds = [config.seed] if seeds is None else list(seeds)
     if abstract:
-        config = config_lib.apply_overrides(config, {"model.pretrained": ""})
+        config = config_lib.apply_overrides(config, {"model.pretrained": "", "model.init_from": ""})
         states = [jax.eval_shape(functools.partial(_init_state, config, model, tx, s))
                   for s in seeds]
     else:
         states = [_init_state(config, model, tx, s) for s in seeds]
     optim.check_head_lr(config.train, states[0].params)
+    if config.train.trainable == "dcrm" and "dcrm" not in states[0].params:
+        raise ValueError("train.trainable='dcrm' needs model.dcrm.enabled=True")
     if len(seeds) == 1:
         engine: Any = parallel.create_engine(config.parallel, model=model, tx=tx,
                                              train_config=config.train, num_classes=num_classes)

@@ -19,7 +19,7 @@ from sfs_jax.data.sources import (
     folder_source,
     parse_id_map,
 )
-from sfs_jax.data.synthetic import SyntheticSource
+from sfs_jax.data.synthetic import SyntheticSource, SyntheticStream
 
 # data.source name -> builder(data_config, split, table) of a random-access source.
 SOURCES: dict[str, Callable[[Any, str, ClassTable], Any]] = {}
@@ -75,6 +75,18 @@ def _synthetic(data_config: Any, split: str, table: ClassTable) -> SyntheticSour
         count = max(1, count // 4)
     return SyntheticSource(count, tuple(data_config.synthetic_size),
                            seed=int(data_config.synthetic_seed), split=split, table=table)
+
+
+@register_source("synthetic_stream")
+def _synthetic_stream(data_config: Any, split: str, table: ClassTable):
+    """Unbounded training scenes; val/test are fixed sets of ``data.synthetic_count`` each."""
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"synthetic scenes have splits train/val/test, not '{split}'")
+    size, seed = tuple(data_config.synthetic_size), int(data_config.synthetic_seed)
+    if split == "train":
+        return SyntheticStream(size, seed=seed, table=table)
+    return SyntheticSource(int(data_config.synthetic_count), size, seed=seed, split=split,
+                           table=table)
 
 
 @register_source("camvid")

@@ -10,6 +10,10 @@ same for any number of grain workers, and a loader's whole state is the next ste
 grain's DataLoader hands worker ``w`` of ``W`` the sampler indices ``w, w+W, ...``, batches them
 in the worker and returns the workers' batches round robin; ``_StreamSampler`` inverts that
 arrangement so that output batch ``n`` holds the records of global step ``n``.
+
+An unbounded source (``source.unbounded``, e.g. ``synthetic_stream``) has no epochs: the record at
+stream position ``g = step·global_batch + row`` is ``source[stream_index(seed, g)]``, again a pure
+function of ``(seed, step, row)`` (its loader state holds ``num_records = 0``).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ import grain.python as grain
 import numpy as np
 
 from sfs_jax.classes import IGNORE
+from sfs_jax.data.synthetic.source import stream_index
 from sfs_jax.data.transforms import AugmentConfig, augment, eval_transform
 
 _STATE_KEYS = ("seed", "global_batch", "num_records")
@@ -75,6 +80,8 @@ class _StreamSampler:
         return step * self.global_batch + self.process_index * self.local_batch + j
 
     def record_key(self, position: int) -> int:
+        if self.num_records == 0:  # unbounded source
+            return stream_index(self.seed, position)
         epoch, pos = divmod(position, self.num_records)
         if not self.shuffle:
             return pos
@@ -131,7 +138,8 @@ class TrainLoader:
         if global_batch % process_count:
             raise ValueError(f"data.batch_size {global_batch} is not divisible by the "
                              f"{process_count} processes")
-        if len(source) == 0:
+        self.unbounded = bool(getattr(source, "unbounded", False))
+        if not self.unbounded and len(source) == 0:
             raise ValueError(f"empty data source {source!r}")
         self.source = source
         self.seed, self.global_batch, self.num_steps = int(seed), int(global_batch), int(num_steps)
@@ -148,7 +156,7 @@ class TrainLoader:
         if self.num_workers > 0:
             _ensure_absl_flags()
         sampler = _StreamSampler(
-            num_records=len(self.source), seed=self.seed, global_batch=self.global_batch,
+            num_records=self._num_records(), seed=self.seed, global_batch=self.global_batch,
             local_batch=self.local_batch, process_index=self.process_index,
             workers=self.num_workers, start_step=self.step,
             num_steps=self.num_steps - self.step, shuffle=self.shuffle)
@@ -186,9 +194,12 @@ class TrainLoader:
     def __len__(self) -> int:
         return self.num_steps
 
+    def _num_records(self) -> int:
+        return 0 if self.unbounded else len(self.source)
+
     def get_state(self) -> dict[str, int]:
         return {"step": self.step, "seed": self.seed, "global_batch": self.global_batch,
-                "num_records": len(self.source)}
+                "num_records": self._num_records()}
 
     def set_state(self, state: dict[str, Any]) -> None:
         """Continue from ``state``; refuses a state of another seed, batch size or dataset."""

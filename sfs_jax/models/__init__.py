@@ -58,12 +58,16 @@ class SegmentationModel(nn.Module):
 
     ``placement='output'`` (the paper) upsamples the native logits bilinearly to H×W and refines
     there; ``'head'`` refines at the net's native stride and upsamples afterwards (far cheaper).
+    ``freeze_net=True`` (the DCRM probe) runs the net in inference mode (BatchNorm statistics
+    used, never updated), stops gradients at its logits and drops its auxiliary heads: only DCRM
+    learns.
     """
 
     net: nn.Module
     num_classes: int
     dcrm: DCRMConfig | None = None
     placement: str = "output"
+    freeze_net: bool = False
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
 
@@ -74,12 +78,17 @@ class SegmentationModel(nn.Module):
             raise ValueError(f"placement must be one of {PLACEMENTS}, got '{self.placement}'")
         size = images.shape[1:3]
         x = normalize_images(images, self.dtype)
-        logits, aux = self.net(x, train)
+        if self.freeze_net:
+            logits, aux = self.net(x, False)
+            logits, aux = jax.lax.stop_gradient(logits), ()
+        else:
+            logits, aux = self.net(x, train)
         refine = None
         if self.dcrm is not None:
             refine = DCRM(self.num_classes, filter=self.dcrm.filter, asn=self.dcrm.asn,
                           pool=self.dcrm.pool, upsample=self.dcrm.upsample,
-                          hidden=self.dcrm.hidden, axis_name=self.axis_name, dtype=self.dtype,
+                          hidden=self.dcrm.hidden, conv_kernel=self.dcrm.conv_kernel,
+                          axis_name=self.axis_name, dtype=self.dtype,
                           name="dcrm")
         if refine is not None and self.placement == "head":
             logits = refine(logits, train)
@@ -94,7 +103,7 @@ class SegmentationModel(nn.Module):
 
 def create(name: str, num_classes: int, *, dcrm: Mapping[str, Any] | DCRMConfig | None = None,
            backbone: str = "resnet18", width: int = 128, axis_name: str | None = None,
-           dtype: Dtype | str = jnp.float32) -> SegmentationModel:
+           dtype: Dtype | str = jnp.float32, freeze_net: bool = False) -> SegmentationModel:
     """Build the registered network ``name`` wrapped in a :class:`SegmentationModel`."""
     if name not in MODELS:
         raise ValueError(f"unknown model '{name}' (known: {', '.join(sorted(MODELS))})")
@@ -103,11 +112,13 @@ def create(name: str, num_classes: int, *, dcrm: Mapping[str, Any] | DCRMConfig 
     net = MODELS[name](num_classes=num_classes, backbone=backbone, width=width,
                        axis_name=axis_name, dtype=dtype)
     return SegmentationModel(net=net, num_classes=num_classes, dcrm=dcrm_config,
-                             placement=placement, axis_name=axis_name, dtype=dtype)
+                             placement=placement, axis_name=axis_name, dtype=dtype,
+                             freeze_net=freeze_net)
 
 
 def create_from_config(model_config: Any, num_classes: int, axis_name: str | None = None,
-                       dtype: Dtype | str = jnp.float32) -> SegmentationModel:
+                       dtype: Dtype | str = jnp.float32,
+                       freeze_net: bool = False) -> SegmentationModel:
     """:func:`create` from ``config.model`` (keys of ``config.base_config().model``).
 
     ``model.pretrained`` is not read here: weights enter after ``init`` via
@@ -115,7 +126,7 @@ def create_from_config(model_config: Any, num_classes: int, axis_name: str | Non
     """
     return create(model_config.name, num_classes, dcrm=model_config.dcrm,
                   backbone=model_config.backbone, width=int(model_config.width),
-                  axis_name=axis_name, dtype=dtype)
+                  axis_name=axis_name, dtype=dtype, freeze_net=freeze_net)
 
 
 def model_names() -> Sequence[str]:

@@ -11,8 +11,11 @@ Given class scores ``z`` (B×H×W×C):
 5. output ``z + σ(T)``.
 
 The generator's last layer starts at zero (kernel and bias), so the module is an exact identity at
-initialisation: the refined network starts at the vanilla network's performance. ``filter='static'``
-replaces the generator by one learned C×C matrix shared by all pixels (also zero-initialised).
+initialisation: the refined network starts at the vanilla network's performance. Two static rows:
+``filter='conv'`` is the paper's Table 2 ablation (PUDF "replaced with a simple convolution": a
+learned ``conv_kernel``×``conv_kernel`` convolution on ``z``, no pooling, ASN kept);
+``filter='static'`` keeps the pooling and replaces the generator by one learned C×C matrix shared
+by all pixels (not the paper's). Both are zero-initialised.
 
 Memory, not arithmetic, bounds DCRM at full resolution. The filter tensor ``W`` (the 1×1 conv's
 output, C² values per pixel) is materialised once: 396 MB in float32 at 640×1280 with C = 11; the
@@ -34,7 +37,7 @@ import jax.numpy as jnp
 
 from sfs_jax.models.layers import ConvBNReLU, Dtype, resize
 
-FILTERS = ("dynamic", "static")
+FILTERS = ("dynamic", "static", "conv")
 UPSAMPLES = ("bilinear", "nearest")
 PLACEMENTS = ("output", "head")
 
@@ -48,6 +51,7 @@ class DCRMConfig:
     pool: int = 20
     upsample: str = "bilinear"
     hidden: tuple[int, ...] = (32,)
+    conv_kernel: int = 3  # filter='conv': the k of its k×k convolution
 
     def __post_init__(self) -> None:
         if self.filter not in FILTERS:
@@ -57,6 +61,9 @@ class DCRMConfig:
                 f"model.dcrm.upsample must be one of {UPSAMPLES}, got '{self.upsample}'")
         if isinstance(self.pool, bool) or not isinstance(self.pool, int) or self.pool < 1:
             raise ValueError(f"model.dcrm.pool must be a positive int, got {self.pool!r}")
+        k = self.conv_kernel
+        if isinstance(k, bool) or not isinstance(k, int) or k < 1:
+            raise ValueError(f"model.dcrm.conv_kernel must be a positive int, got {k!r}")
         hidden = tuple(self.hidden)
         if not all(isinstance(h, int) and h > 0 for h in hidden):
             raise ValueError(f"model.dcrm.hidden must be positive ints, got {self.hidden!r}")
@@ -149,6 +156,7 @@ class DCRM(nn.Module):
     pool: int = 20
     upsample: str = "bilinear"
     hidden: Sequence[int] = (32,)
+    conv_kernel: int = 3
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
 
@@ -157,16 +165,22 @@ class DCRM(nn.Module):
         c = self.num_classes
         if z.shape[-1] != c:
             raise ValueError(f"DCRM expects {c} classes in the last axis, got shape {z.shape}")
-        DCRMConfig(self.filter, self.asn, self.pool, self.upsample, tuple(self.hidden))  # checks
+        DCRMConfig(self.filter, self.asn, self.pool, self.upsample, tuple(self.hidden),
+                   self.conv_kernel)  # checks
         x = z.astype(self.dtype)
-        p = pudf_pool(x, int(self.pool), self.upsample)
-        if self.filter == "dynamic":
+        if self.filter == "conv":  # no pooling: a learned k×k convolution on the scores
+            k = int(self.conv_kernel)
+            t = nn.Conv(c, (k, k), padding="SAME", kernel_init=nn.initializers.zeros,
+                        dtype=self.dtype, name="conv_filter")(x)
+        elif self.filter == "dynamic":
+            p = pudf_pool(x, int(self.pool), self.upsample)
             h = x
             for i, width in enumerate(self.hidden):
                 h = ConvBNReLU(int(width), 3, axis_name=self.axis_name, dtype=self.dtype,
                                name=f"gen_{i}")(h, train)
             t = FilterHead(c, dtype=self.dtype, name="gen_out")(h, p)
         else:
+            p = pudf_pool(x, int(self.pool), self.upsample)
             m = self.param("static_filter", nn.initializers.zeros, (c, c), jnp.float32)
             t = jnp.einsum("ij,...j->...i", m.astype(self.dtype), p)
         if self.asn:

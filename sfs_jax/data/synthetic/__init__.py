@@ -15,6 +15,10 @@ within ``context_radius(width)`` pixels of a braille-block pixel is a traversabl
 curb pixel a non-traversable curb. So a traversable curb always has braille blocks near it and a
 non-traversable curb never does: only context separates them.
 
+Training on an unbounded stream (``data.source='synthetic_stream'``): ``SyntheticStream`` renders
+train scene ``stream_index(train seed, position)``, so no scene repeats and the stream is a pure
+function of (seed, step, row); val and test stay fixed sets of ``data.synthetic_count`` scenes.
+
 Three layouts: 'street' (looking along a street with crosswalk and curb ramps), 'crossing'
 (standing on a sidewalk facing a crossing) and 'doorway' (leaving a lobby towards a crossing).
 """
@@ -35,10 +39,17 @@ from sfs_jax.data.synthetic.scene import (
     SIDEWALK,
     TRAV_CURB,
 )
-from sfs_jax.data.synthetic.source import SPLIT_OFFSETS, SyntheticSource, render_scene
+from sfs_jax.data.synthetic.source import (
+    SPLIT_OFFSETS,
+    SyntheticSource,
+    SyntheticStream,
+    render_scene,
+    stream_index,
+)
 
 __all__ = [
     "ASPHALT", "BRAILLE", "CEMENT", "CROSSWALK", "CURB", "GRASS", "INDOOR", "LAYOUTS", "NONTRAV",
     "NONTRAV_CURB", "PEDROAD", "SIDEWALK", "SPLIT_OFFSETS", "TRAV_CURB", "SyntheticSource",
-    "context_radius", "curb_context_rule", "make_scene", "render", "render_scene",
+    "SyntheticStream", "context_radius", "curb_context_rule", "make_scene", "render",
+    "render_scene", "stream_index",
 ]

@@ -83,3 +83,42 @@ class SyntheticSource:
     def __repr__(self) -> str:
         return (f"SyntheticSource(split={self.split!r}, count={self.count}, size={self.size}, "
                 f"seed={self.seed})")
+
+
+STREAM_SPAN = 1 << 40  # scene indices of one training seed: seed · 2^40 + stream position
+
+
+def stream_index(seed: int, position: int) -> int:
+    """The training scene at ``position`` of training seed ``seed``'s stream (each seed sees its
+    own scenes; the stream never repeats one)."""
+    return int(seed) % (1 << 20) * STREAM_SPAN + int(position)
+
+
+class SyntheticStream:
+    """Unbounded training scenes: ``stream[k]`` is train scene ``k`` of ``seed``, made on demand.
+
+    ``unbounded = True`` tells the loader to draw record ``stream_index(train seed, position)``
+    instead of permuting epochs; ``len()`` is a nominal bound on the keys. Nothing is cached (a
+    scene is seen once).
+    """
+
+    unbounded = True
+
+    def __init__(self, size: tuple[int, int] = (96, 128), seed: int = 0,
+                 table: ClassTable = SFS_CLASSES):
+        SyntheticSource(1, size, seed=seed, split="train", table=table)  # same checks
+        self.size, self.seed, self.split, self.table = tuple(size), int(seed), "train", table
+        self.image_size = (int(size[0]), int(size[1]))
+
+    def __len__(self) -> int:
+        return (1 << 20) * STREAM_SPAN
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        i = int(i)
+        if i < 0:
+            raise IndexError(f"synthetic stream scene {i} is negative")
+        scene = render_scene(self.seed, i, self.size, "train")
+        return {"image": scene["image"], "label": scene["label"], "name": scene["name"]}
+
+    def __repr__(self) -> str:
+        return f"SyntheticStream(size={self.size}, seed={self.seed})"

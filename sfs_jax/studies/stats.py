@@ -1,0 +1,157 @@
+"""Seed-paired differences to a baseline row with 95 % t-intervals, and their every-seed figure.
+
+For a row R and the baseline B run with the same seeds, the paired difference of a metric is
+``d_s = R_s − B_s`` per seed ``s``; its interval is ``mean(d) ± t_{n−1, 0.975} · sd(d) / √n``
+(sample sd, ddof = 1). Pairing removes what the seed shares between rows (initial weights and
+data order, see tests/test_study.py), so it is tighter than comparing the rows' means.
+
+    python -m sfs_jax.studies.stats SWEEP_DIR --baseline vanilla [--split test]
+
+writes ``paired[_SPLIT].{json,md,png}`` next to ``sweep.json`` and prints the JSON last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sfs_jax.studies.aggregate import RunResult, load_results
+
+METRICS = ("miou", "Traversable curb", "Non-traversable curb")
+
+
+def t_interval(diffs: Sequence[float], level: float = 0.95) -> dict[str, Any]:
+    """Mean, sample sd, n and the two-sided t-interval of ``diffs`` (None bounds when n < 2)."""
+    from scipy import stats
+
+    d = np.asarray([float(x) for x in diffs], np.float64)
+    n = int(d.size)
+    mean = float(d.mean()) if n else math.nan
+    if n < 2:
+        return {"mean": mean, "sd": None, "n": n, "lo": None, "hi": None, "t": None}
+    sd = float(d.std(ddof=1))
+    t = float(stats.t.ppf(0.5 + level / 2, n - 1))
+    half = t * sd / math.sqrt(n)
+    return {"mean": mean, "sd": sd, "n": n, "lo": mean - half, "hi": mean + half, "t": t}
+
+
+def metric_value(evaluation: Mapping[str, Any], metric: str) -> float | None:
+    """``'miou'`` or a class name of ``eval.json``'s ``iou`` (NaN / absent → None)."""
+    v = evaluation.get("miou") if metric == "miou" else (evaluation.get("iou") or {}).get(metric)
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return None
+    return float(v)
+
+
+def by_group_and_seed(results: Sequence[RunResult]) -> dict[str, dict[int, Mapping[str, Any]]]:
+    """Finished runs as ``{row label: {seed: eval}}`` (the row label is the group folder)."""
+    out: dict[str, dict[int, Mapping[str, Any]]] = {}
+    for r in results:
+        if r.eval is None or r.seed is None:
+            continue
+        out.setdefault(r.label or r.group, {})[int(r.seed)] = r.eval
+    return out
+
+
+def paired_differences(rows: Mapping[str, Mapping[int, Mapping[str, Any]]], baseline: str,
+                       metrics: Sequence[str] = METRICS) -> dict[str, Any]:
+    """For every row but ``baseline`` and every metric: per-seed differences (in IoU points,
+    ×100) over the seeds both rows finished, and their :func:`t_interval`."""
+    if baseline not in rows:
+        raise ValueError(f"baseline row '{baseline}' not among the finished rows {sorted(rows)}")
+    base = rows[baseline]
+    out: dict[str, Any] = {"baseline": baseline, "metrics": list(metrics), "rows": {}}
+    for label, seeds in rows.items():
+        if label == baseline:
+            continue
+        per_metric = {}
+        for m in metrics:
+            pairs = {s: (metric_value(seeds[s], m), metric_value(base[s], m))
+                     for s in sorted(set(seeds) & set(base))}
+            diffs = {s: 100 * (a - b) for s, (a, b) in pairs.items()
+                     if a is not None and b is not None}
+            per_metric[m] = {"per_seed": diffs, **t_interval(list(diffs.values()))}
+        out["rows"][label] = per_metric
+    return out
+
+
+def to_markdown(paired: Mapping[str, Any]) -> str:
+    metrics = paired["metrics"]
+    lines = [f"Paired difference to **{paired['baseline']}** (IoU points, mean [95 % t-interval],"
+             " n seeds)", "", "| row | " + " | ".join(metrics) + " |",
+             "|---|" + "---|" * len(metrics)]
+    for label, per in paired["rows"].items():
+        cells = []
+        for m in metrics:
+            s = per[m]
+            if s["lo"] is None:
+                cells.append(f"{s['mean']:+.2f} (n={s['n']})" if s["n"] else "–")
+            else:
+                cells.append(f"{s['mean']:+.2f} [{s['lo']:+.2f}, {s['hi']:+.2f}] (n={s['n']})")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_paired(paired: Mapping[str, Any], path: str | Path) -> Path:
+    """One panel per metric: every seed's difference (dots) and the mean with its interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics, labels = paired["metrics"], list(paired["rows"])
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
+    for ax, m in zip(axes[0], metrics, strict=True):
+        for i, label in enumerate(labels):
+            s = paired["rows"][label][m]
+            ys = list(s["per_seed"].values())
+            ax.scatter([i] * len(ys), ys, s=14, alpha=0.7, color="tab:blue")
+            for seed, y in s["per_seed"].items():
+                ax.annotate(str(seed), (i, y), xytext=(4, 0), textcoords="offset points",
+                            fontsize=6, color="grey")
+            if s["lo"] is not None:
+                ax.errorbar([i + 0.18], [s["mean"]], color="black", capsize=4, marker="s",
+                            yerr=[[s["mean"] - s["lo"]], [s["hi"] - s["mean"]]])
+        ax.axhline(0, color="grey", lw=1, ls="--")
+        ax.set_xticks(range(len(labels)), labels, rotation=20, fontsize=7)
+        ax.set_title(f"{m}: row − {paired['baseline']}", fontsize=9)
+        ax.set_ylabel("IoU points")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("sweep_dir")
+    p.add_argument("--baseline", default="vanilla")
+    p.add_argument("--baseline-eval", default="",
+                   help="an eval.json that is the baseline of every seed (e.g. a frozen net's)")
+    p.add_argument("--split", default=None)
+    p.add_argument("--metrics", nargs="+", default=list(METRICS))
+    args = p.parse_args(argv)
+    sweep_dir = Path(args.sweep_dir)
+    results, _ = load_results(sweep_dir, args.split)
+    rows = by_group_and_seed(results)
+    if args.baseline_eval:
+        fixed = json.loads(Path(args.baseline_eval).read_text())
+        rows[args.baseline] = {s: fixed for seeds in rows.values() for s in seeds}
+    paired = paired_differences(rows, args.baseline, args.metrics)
+    stem = "paired" + (f"_{args.split}" if args.split else "")
+    (sweep_dir / f"{stem}.json").write_text(json.dumps(paired, indent=1) + "\n")
+    (sweep_dir / f"{stem}.md").write_text(to_markdown(paired))
+    plot_paired(paired, sweep_dir / f"{stem}.png")
+    print(json.dumps(paired))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
