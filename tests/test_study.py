@@ -182,17 +182,25 @@ def test_paired_differences_pair_by_seed(tmp_path):
 # ----------------------------------------------------------------------------- the probe
 
 
-def test_probe_trains_only_dcrm_from_a_trained_workdir(tmp_path):
+PROBE_BASE = {"model.width": 16, "data.synthetic_count": 2, "train.steps": 1, "train.warmup": 0,
+              "train.log_every": 1, "train.eval_every": 1, "train.checkpoint_every": 1,
+              "train.progress": False, "eval.num_images": 1, "eval.num_vis": 0}
+
+
+@pytest.fixture(scope="module")
+def vanilla_workdir(tmp_path_factory):
     from sfs_jax.training import train
 
-    base = {"model.width": 16, "data.synthetic_count": 2, "train.steps": 1, "train.warmup": 0,
-            "train.log_every": 1, "train.eval_every": 1, "train.checkpoint_every": 1,
-            "train.progress": False, "eval.num_images": 1, "eval.num_vis": 0}
-    vanilla = _cfg(**base, **{"model.dcrm.enabled": False})
-    train.run(vanilla, tmp_path / "vanilla")
-    trained = jax.device_get(run.load_run(tmp_path / "vanilla").state)
+    workdir = tmp_path_factory.mktemp("probe") / "vanilla"
+    train.run(_cfg(**PROBE_BASE, **{"model.dcrm.enabled": False}), workdir)
+    return workdir
 
-    probe = _cfg(**base, **{"model.dcrm.hidden": (4,), "model.init_from": str(tmp_path / "vanilla"),
+
+def test_probe_trains_only_dcrm_from_a_trained_workdir(vanilla_workdir):
+    base = PROBE_BASE
+    trained = jax.device_get(run.load_run(vanilla_workdir).state)
+
+    probe = _cfg(**base, **{"model.dcrm.hidden": (4,), "model.init_from": str(vanilla_workdir),
                             "train.trainable": "dcrm", "train.aux_weight": 0.0})
     r = run.build_run(probe)
     start = jax.device_get(r.state)
@@ -210,6 +218,26 @@ def test_probe_trains_only_dcrm_from_a_trained_workdir(tmp_path):
     assert any(jax.tree_util.tree_leaves(moved))
     with pytest.raises(ValueError, match="dcrm"):
         run.build_run(_cfg(**base, **{"model.dcrm.enabled": False, "train.trainable": "dcrm"}))
+
+
+def test_cached_probe_writes_paired_evals(vanilla_workdir, tmp_path, capsys):
+    import json
+
+    from sfs_jax.benchmarks import dcrm_probe
+
+    out = tmp_path / "probe"
+    dcrm_probe.main(["--workdir", str(vanilla_workdir), "--out", str(out), "--seeds", "0",
+                     "--variants", "DCRM", "conv", "--train-scenes", "2", "--val-scenes", "1",
+                     "--steps", "2", "--batch", "1"])
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert [r["variant"] for r in summary["runs"]] == ["DCRM", "conv"]
+    before = json.loads((out / "before" / "eval.json").read_text())
+    assert before["num_images"] == 1 and "Traversable curb" in before["iou"]
+    stats.main([str(out), "--baseline", "before", "--baseline-eval",
+                str(out / "before" / "eval.json")])
+    paired = json.loads((out / "paired.json").read_text())
+    assert set(paired["rows"]) == {"DCRM", "conv"}
+    assert paired["rows"]["DCRM"]["miou"]["n"] == 1
 
 
 # ----------------------------------------------------------------------------- measurements

@@ -4,7 +4,8 @@ Vertical thickness: in every image column, the length in pixels of each maximal 
 (a curb seen from a low camera is a horizontal band, so its thickness is vertical). Reported per
 class as quantiles over all runs (``median``: every run counts once) and over the class's pixels
 (``pixel_median``: the thickness of the run a random pixel of the class lies in), with the
-class's share of all pixels. Prints one JSON object last; ``--figure PATH`` draws the run-length histograms.
+class's share of all pixels. Prints one JSON object last; ``--figure PATH`` draws the
+run-length histograms.
 
     python -m sfs_jax.benchmarks.synthetic_stats --sizes 64x96 128x192 --scenes 200 \\
         --json docs/results/synthetic_stats.json --figure docs/results/synthetic_thickness.png

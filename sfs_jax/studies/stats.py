@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -53,9 +54,13 @@ def by_group_and_seed(results: Sequence[RunResult]) -> dict[str, dict[int, Mappi
     """Finished runs as ``{row label: {seed: eval}}`` (the row label is the group folder)."""
     out: dict[str, dict[int, Mapping[str, Any]]] = {}
     for r in results:
-        if r.eval is None or r.seed is None:
+        seed = r.seed
+        if seed is None:  # a folder of workdirs: the seed is in the run's folder name
+            found = re.fullmatch(r"seed=(-?\d+)", Path(r.name).name)
+            seed = int(found.group(1)) if found else None
+        if r.eval is None or seed is None:
             continue
-        out.setdefault(r.label or r.group, {})[int(r.seed)] = r.eval
+        out.setdefault(r.label or r.group, {})[int(seed)] = r.eval
     return out
 
 
