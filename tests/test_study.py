@@ -228,7 +228,7 @@ def test_cached_probe_writes_paired_evals(vanilla_workdir, tmp_path, capsys):
     out = tmp_path / "probe"
     dcrm_probe.main(["--workdir", str(vanilla_workdir), "--out", str(out), "--seeds", "0",
                      "--variants", "DCRM", "conv", "--train-scenes", "2", "--val-scenes", "1",
-                     "--steps", "2", "--batch", "1"])
+                     "--steps", "2", "--batch", "1", "--crop", "16x24"])
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert [r["variant"] for r in summary["runs"]] == ["DCRM", "conv"]
     before = json.loads((out / "before" / "eval.json").read_text())

@@ -74,7 +74,7 @@ def evaluate(apply_fn: Any, z: np.ndarray, y: np.ndarray, names: Sequence[str],
 
 def train_variant(variant: str, seed: int, train: tuple[np.ndarray, np.ndarray],
                   val: tuple[np.ndarray, np.ndarray], train_config: Any, names: Sequence[str],
-                  batch: int) -> dict[str, Any]:
+                  batch: int, crop: tuple[int, int] | None = None) -> dict[str, Any]:
     start = time.perf_counter()
     zt, yt = train
     c = zt.shape[-1]
@@ -102,9 +102,15 @@ def train_variant(variant: str, seed: int, train: tuple[np.ndarray, np.ndarray],
     losses_seen = []
     for k in range(int(train_config.steps)):
         idx = np.sort(order[k * batch:(k + 1) * batch])
+        zb, yb = zt[idx], yt[idx]
+        if crop:  # one random window per batch: cheaper steps, DCRM is still scored whole
+            y0 = rng.integers(0, zt.shape[1] - crop[0] + 1)
+            x0 = rng.integers(0, zt.shape[2] - crop[1] + 1)
+            zb = zb[:, y0:y0 + crop[0], x0:x0 + crop[1]]
+            yb = yb[:, y0:y0 + crop[0], x0:x0 + crop[1]]
         params, stats, opt_state, loss = step(params, stats, opt_state,
-                                              jnp.asarray(zt[idx], jnp.float32),
-                                              jnp.asarray(yt[idx], jnp.int32))
+                                              jnp.asarray(zb, jnp.float32),
+                                              jnp.asarray(yb, jnp.int32))
         losses_seen.append(float(loss))
     trained = {"params": params, "batch_stats": stats}
     apply_fn = jax.jit(lambda z: module.apply(trained, z, train=False))
@@ -125,8 +131,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--lr", type=float, default=0.01)
+    p.add_argument("--crop", default="", help="HxW: train DCRM on random windows of the scores")
     args = p.parse_args(argv)
     out = Path(args.out)
+    crop = tuple(int(v) for v in args.crop.lower().split("x")) if args.crop else None
     t0 = time.perf_counter()
     r = run.load_run(args.workdir)
     names = list(r.class_table.names)
@@ -146,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 result = json.loads(path.read_text())
             else:
                 result = train_variant(variant, seed, train, val, train_config, names,
-                                       args.batch)
+                                       args.batch, crop)
                 files.write_text_atomic(path, json.dumps(result, indent=1))
             runs.append({"variant": variant, "seed": seed, **result})
             print(f"{variant} seed {seed}: mIoU {100 * result['miou']:.2f} "
@@ -155,6 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"({result.get('wall_s', 0):.0f} s)", flush=True)
     print(json.dumps({"workdir": args.workdir, "cache_s": cache_s, "before": before,
                       "steps": args.steps, "batch": args.batch, "lr": args.lr,
+                      "crop": list(crop) if crop else None,
                       "train_scenes": args.train_scenes, "val_scenes": args.val_scenes,
                       "runs": runs}))
     return 0
