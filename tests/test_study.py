@@ -263,3 +263,19 @@ def test_context_probe_logistic_fit_and_braille_feature():
     samples = context_probe.sample_pixels(SIZE, 3, "val", per_class=5)
     xb, yb = context_probe.features(samples, 3, radius=4.0)
     assert xb.shape[1] == 3 * 3 * 3 + 1 and len(xb) == len(yb) > 0
+
+
+def test_asn_changes_neither_the_loss_nor_the_prediction():
+    """σ(T) = T − mean_c T shifts every class score of a pixel by the same amount: softmax, the
+    (OHEM) cross-entropy and argmax are all blind to it, so DCRM and DCRM without ASN train and
+    predict identically (the probe found them equal to the last digit; this is why)."""
+    from sfs_jax import losses
+    from sfs_jax.models.dcrm import asn
+
+    z = jax.random.normal(jax.random.key(0), (2, 8, 8, 11)) * 3
+    t = jax.random.normal(jax.random.key(1), (2, 8, 8, 11)) * 5
+    y = jax.random.randint(jax.random.key(2), (2, 8, 8), 0, 11)
+    for fn in (losses.cross_entropy, losses.ohem_cross_entropy):
+        a, b = fn(z + t, y), fn(z + asn(t), y)
+        np.testing.assert_allclose(a, b, rtol=1e-5)
+    np.testing.assert_array_equal(jnp.argmax(z + t, -1), jnp.argmax(z + asn(t), -1))
