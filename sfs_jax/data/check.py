@@ -106,7 +106,7 @@ def scan(data_config: Any, split: str, limit: int = 0) -> Report:
     kind = data_config.source
     table = class_table(data_config)
     report = Report(kind, split, table, pixels=np.zeros(len(table) + 1, np.int64))
-    if kind == "synthetic":
+    if kind not in ("folder", "camvid"):  # sources that read no files (synthetic scenes)
         source = build_source(data_config, split)
     else:
         try:
@@ -119,7 +119,9 @@ def scan(data_config: Any, split: str, limit: int = 0) -> Report:
             return report
         source = FolderSource(pairs, table, mask_format=fmt, id_map=id_map,
                               name=f"{kind}/{split}")
-    n = len(source) if limit <= 0 else min(limit, len(source))
+    # An unbounded source (the synthetic stream) is sampled: its first 64 items unless told.
+    total = len(source) if not getattr(source, "unbounded", False) else (limit or 64)
+    n = total if limit <= 0 else min(limit, total)
     for i in range(n):
         try:
             item = source[i]

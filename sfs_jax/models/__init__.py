@@ -60,12 +60,16 @@ class SegmentationModel(nn.Module):
 
     ``placement='output'`` (the paper) upsamples the native logits bilinearly to H×W and refines
     there; ``'head'`` refines at the net's native stride and upsamples afterwards (far cheaper).
+    ``freeze_net=True`` (the DCRM probe) runs the net in inference mode (BatchNorm statistics
+    used, never updated), stops gradients at its logits and drops its auxiliary heads: only DCRM
+    learns.
     """
 
     net: nn.Module
     num_classes: int
     dcrm: DCRMConfig | None = None
     placement: str = "output"
+    freeze_net: bool = False
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
 
@@ -76,12 +80,17 @@ class SegmentationModel(nn.Module):
             raise ValueError(f"placement must be one of {PLACEMENTS}, got '{self.placement}'")
         size = images.shape[1:3]
         x = normalize_images(images, self.dtype)
-        logits, aux = self.net(x, train)
+        if self.freeze_net:
+            logits, aux = self.net(x, False)
+            logits, aux = jax.lax.stop_gradient(logits), ()
+        else:
+            logits, aux = self.net(x, train)
         refine = None
         if self.dcrm is not None:
             refine = DCRM(self.num_classes, filter=self.dcrm.filter, asn=self.dcrm.asn,
                           pool=self.dcrm.pool, upsample=self.dcrm.upsample,
-                          hidden=self.dcrm.hidden, axis_name=self.axis_name, dtype=self.dtype,
+                          hidden=self.dcrm.hidden, conv_kernel=self.dcrm.conv_kernel,
+                          axis_name=self.axis_name, dtype=self.dtype,
                           name="dcrm")
         if refine is not None and self.placement == "head":
             logits = refine(logits, train)
@@ -109,11 +118,14 @@ def _takes(factory: Callable[..., nn.Module], key: str) -> bool:
 
 def create(name: str, num_classes: int, *, dcrm: Mapping[str, Any] | DCRMConfig | None = None,
            backbone: str = "resnet18", width: int = 128, axis_name: str | None = None,
-           dtype: Dtype | str = jnp.float32, **options: Any) -> SegmentationModel:
+           dtype: Dtype | str = jnp.float32, freeze_net: bool = False,
+           **options: Any) -> SegmentationModel:
     """Build the registered network ``name`` wrapped in a :class:`SegmentationModel`.
 
     ``options``: keys of :data:`NET_OPTIONS` (e.g. ``ffm='bn'`` for BiSeNet), passed to the
     factories that take them; a non-default value for a network without it is a ``ValueError``.
+    ``freeze_net=True`` (the DCRM probe) runs the net in inference mode, stops gradients at its
+    logits and drops its auxiliary heads.
     """
     if name not in MODELS:
         raise ValueError(f"unknown model '{name}' (known: {', '.join(sorted(MODELS))})")
@@ -131,11 +143,13 @@ def create(name: str, num_classes: int, *, dcrm: Mapping[str, Any] | DCRMConfig 
     net = factory(num_classes=num_classes, backbone=backbone, width=width,
                   axis_name=axis_name, dtype=dtype, **net_kw)
     return SegmentationModel(net=net, num_classes=num_classes, dcrm=dcrm_config,
-                             placement=placement, axis_name=axis_name, dtype=dtype)
+                             placement=placement, axis_name=axis_name, dtype=dtype,
+                             freeze_net=freeze_net)
 
 
 def create_from_config(model_config: Any, num_classes: int, axis_name: str | None = None,
-                       dtype: Dtype | str = jnp.float32) -> SegmentationModel:
+                       dtype: Dtype | str = jnp.float32,
+                       freeze_net: bool = False) -> SegmentationModel:
     """:func:`create` from ``config.model`` (keys of ``config.base_config().model``).
 
     ``model.pretrained`` is not read here: weights enter after ``init`` via
@@ -144,7 +158,7 @@ def create_from_config(model_config: Any, num_classes: int, axis_name: str | Non
     options = {k: model_config[k] for k in NET_OPTIONS if k in model_config}
     return create(model_config.name, num_classes, dcrm=model_config.dcrm,
                   backbone=model_config.backbone, width=int(model_config.width),
-                  axis_name=axis_name, dtype=dtype, **options)
+                  axis_name=axis_name, dtype=dtype, freeze_net=freeze_net, **options)
 
 
 def model_names() -> Sequence[str]:

@@ -29,6 +29,7 @@ checkpoints and initial values are the same.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -163,78 +164,107 @@ def tiled_refine(z: jax.Array, layers: Sequence[tuple[jax.Array, ...]],
     normalised with the batch statistics (synchronised over ``axis_name``), which are returned
     as ``[(mean, var), …]`` for the running averages; in eval with the running statistics.
     """
-    b, h, w, c = z.shape
-    nl = len(layers)
-    tile = choose_tile(b, h, w, c, jnp.dtype(dtype).itemsize) if tile is None else int(tile)
-    tile = max(1, min(tile, h))
-    bands = -(-h // tile)
-    # Band t covers rows [s_t, s_t + tile) with s_t = min(t·tile, h − tile): every band lies
-    # inside the image (the last one overlaps its neighbour and writes those rows again).
-    band_start = np.minimum(np.arange(bands) * tile, h - tile).astype(np.int32)
-    span = tile + 2 * nl  # a band with its halo
-    x = z.astype(dtype)
+    bands = _Bands(z, layers, head_kernel, head_matrix, pool=pool, upsample=upsample,
+                   use_asn=use_asn, axis_name=axis_name, dtype=dtype, tile=tile)
+    if train:
+        stats: list[tuple[jax.Array, jax.Array]] = []
+        for i in range(bands.nl):
+            stats.append(bands.batch_stats(i, stats))
+    else:
+        stats = [(layer[3], layer[4]) for layer in layers]
+    band = jax.checkpoint(functools.partial(bands.refine, stats=stats))
+    if bands.count == 1:
+        return band(jnp.int32(0)), stats
 
-    # PUDF: max-pool (partial windows see only real pixels), columns interpolated once on the
-    # small pooled grid, rows per band from the few pooled rows the band's weights touch.
-    ph, pw = -(-h // pool), -(-w // pool)
-    pooled = nn.max_pool(x, window_shape=(pool, pool), strides=(pool, pool),
-                         padding=((0, ph * pool - h), (0, pw * pool - w)))
-    aw = jnp.asarray(interpolation_matrix(w, pw, upsample), dtype)
-    pooled_cols = jnp.einsum("sw,bhwc->bhsc", aw, pooled)  # B × ph × W × C
-    starts, weights = _bands(interpolation_matrix(h, ph, upsample), band_start, tile)
-    starts_a, weights_a = jnp.asarray(starts), jnp.asarray(weights, dtype)
-    band_start_a = jnp.asarray(band_start)
-    nb = weights.shape[-1]
+    def write(out: jax.Array, t: jax.Array) -> tuple[jax.Array, None]:
+        return lax.dynamic_update_slice_in_dim(out, band(t), bands.start[t], axis=1), None
 
-    # The input rows of a band with its halo, zero outside the image. Where the image is at
-    # least a band with its halo tall, they are sliced from z itself (no padded copy of z).
-    padded = h < span
-    xsrc = jnp.pad(x, ((0, 0), (nl, nl), (0, 0), (0, 0))) if padded else x
-    kernels = [layer[0].astype(dtype) for layer in layers]
-    hm = head_matrix.astype(dtype)
-    hk = None if head_kernel is None else head_kernel.astype(dtype)
+    # The output is the scan's carry, updated in place band by band.
+    out, _ = lax.scan(write, jnp.zeros_like(z), jnp.arange(bands.count))
+    return out, stats
 
-    def rows_valid(first_row: jax.Array, n: int) -> jax.Array:
+
+class _Bands:
+    """The row bands of one :func:`tiled_refine` call and the per-band computations."""
+
+    def __init__(self, z: jax.Array, layers: Sequence[tuple[jax.Array, ...]],
+                 head_kernel: jax.Array | None, head_matrix: jax.Array, *, pool: int,
+                 upsample: str, use_asn: bool, axis_name: str | None, dtype: Dtype,
+                 tile: int | None) -> None:
+        b, h, w, c = z.shape
+        self.z, self.layers, self.nl = z, layers, len(layers)
+        self.shape, self.use_asn = (b, h, w, c), use_asn
+        self.axis_name, self.dtype = axis_name, dtype
+        tile = choose_tile(b, h, w, c, jnp.dtype(dtype).itemsize) if tile is None else int(tile)
+        self.tile = tile = max(1, min(tile, h))
+        self.count = -(-h // tile)
+        # Band t covers rows [s_t, s_t + tile) with s_t = min(t·tile, h − tile): every band lies
+        # inside the image (the last one overlaps its neighbour and writes those rows again).
+        band_start = np.minimum(np.arange(self.count) * tile, h - tile).astype(np.int32)
+        self.start = jnp.asarray(band_start)
+        self.span = tile + 2 * self.nl  # a band with its halo
+        self.x = x = z.astype(dtype)
+        # PUDF: max-pool (partial windows see only real pixels), columns interpolated once on the
+        # small pooled grid, rows per band from the few pooled rows the band's weights touch.
+        ph, pw = -(-h // pool), -(-w // pool)
+        pooled = nn.max_pool(x, window_shape=(pool, pool), strides=(pool, pool),
+                             padding=((0, ph * pool - h), (0, pw * pool - w)))
+        aw = jnp.asarray(interpolation_matrix(w, pw, upsample), dtype)
+        self.pooled_cols = jnp.einsum("sw,bhwc->bhsc", aw, pooled)  # B × ph × W × C
+        starts, weights = _bands(interpolation_matrix(h, ph, upsample), band_start, tile)
+        self.row_starts, self.row_weights = jnp.asarray(starts), jnp.asarray(weights, dtype)
+        self.nb = weights.shape[-1]
+        # The input rows of a band with its halo, zero outside the image. Where the image is at
+        # least a band with its halo tall, they are sliced from z itself (no padded copy of z).
+        self.padded = h < self.span
+        nl = self.nl
+        self.xsrc = jnp.pad(x, ((0, 0), (nl, nl), (0, 0), (0, 0))) if self.padded else x
+        self.kernels = [layer[0].astype(dtype) for layer in layers]
+        self.hm = head_matrix.astype(dtype)
+        self.hk = None if head_kernel is None else head_kernel.astype(dtype)
+
+    def rows_valid(self, first_row: jax.Array, n: int) -> jax.Array:
         g = first_row + jnp.arange(n)
-        return ((g >= 0) & (g < h))[None, :, None, None]
+        return ((g >= 0) & (g < self.shape[1]))[None, :, None, None]
 
-    def slab(s0: jax.Array) -> jax.Array:
+    def slab(self, s0: jax.Array) -> jax.Array:
         """Rows [s0 − nl, s0 + tile + nl) of x, zero outside the image."""
-        if padded:
-            return lax.dynamic_slice_in_dim(xsrc, s0, span, axis=1)
+        nl, span, h = self.nl, self.span, self.shape[1]
+        if self.padded:
+            return lax.dynamic_slice_in_dim(self.xsrc, s0, span, axis=1)
         src = jnp.clip(s0 - nl, 0, h - span)
-        rows = lax.dynamic_slice_in_dim(xsrc, src, span, axis=1)
+        rows = lax.dynamic_slice_in_dim(self.xsrc, src, span, axis=1)
         if nl == 0:
             return rows
         rows = jnp.pad(rows, ((0, 0), (nl, nl), (0, 0), (0, 0)))
         rows = lax.dynamic_slice_in_dim(rows, s0 - nl - src + nl, span, axis=1)
-        return jnp.where(rows_valid(s0 - nl, span), rows, 0)
+        return jnp.where(self.rows_valid(s0 - nl, span), rows, 0)
 
-    def generator(s0: jax.Array, upto: int, stats: Sequence[tuple[jax.Array, jax.Array]]
-                  ) -> jax.Array:
+    def generator(self, s0: jax.Array, upto: int,
+                  stats: Sequence[tuple[jax.Array, jax.Array]]) -> jax.Array:
         """The band at row ``s0`` through layers ``< upto`` (normalised with ``stats``), then
         layer ``upto``'s convolution (pre-BN); rows: the band plus ``nl − upto − 1`` halo rows."""
-        hcur = slab(s0)
+        hcur = self.slab(s0)
         for i in range(upto + 1):
-            hcur = conv2d(hcur, kernels[i], (1, 1), ((0, 0), (1, 1)))
+            hcur = conv2d(hcur, self.kernels[i], (1, 1), ((0, 0), (1, 1)))
             if i == upto:
                 break
             mean, var = stats[i]
-            hcur = _bn_relu(hcur, mean, var, layers[i][1], layers[i][2], dtype)
-            halo = nl - i - 1
-            hcur = jnp.where(rows_valid(s0 - halo, tile + 2 * halo), hcur, 0)
+            hcur = _bn_relu(hcur, mean, var, self.layers[i][1], self.layers[i][2], self.dtype)
+            halo = self.nl - i - 1
+            hcur = jnp.where(self.rows_valid(s0 - halo, self.tile + 2 * halo), hcur, 0)
         return hcur
 
-    def band_stats(upto: int, stats: Sequence[tuple[jax.Array, jax.Array]]
-                   ) -> tuple[jax.Array, jax.Array]:
+    def batch_stats(self, upto: int, stats: Sequence[tuple[jax.Array, jax.Array]]
+                    ) -> tuple[jax.Array, jax.Array]:
         """Batch mean and (biased) variance of layer ``upto``'s pre-BN features, as flax's
         BatchNorm computes them (float32, ``E[x²] − E[x]²`` clipped at 0)."""
-        halo = nl - upto - 1
+        halo, tile = self.nl - upto - 1, self.tile
 
         @jax.checkpoint
         def body(carry: tuple[jax.Array, jax.Array], t: jax.Array):
-            s0 = band_start_a[t]
-            pre = generator(s0, upto, stats)
+            s0 = self.start[t]
+            pre = self.generator(s0, upto, stats)
             pre = lax.slice_in_dim(pre, halo, halo + tile, axis=1).astype(jnp.float32)
             # Rows of an overlapping last band that its neighbour already counted: not again.
             g = s0 + jnp.arange(tile)
@@ -242,49 +272,35 @@ def tiled_refine(z: jax.Array, layers: Sequence[tuple[jax.Array, ...]],
             s1, s2 = carry
             return (s1 + pre.sum((0, 1, 2)), s2 + (pre * pre).sum((0, 1, 2))), None
 
-        k = layers[upto][0].shape[-1]
+        k = self.layers[upto][0].shape[-1]
         zeros = jnp.zeros((k,), jnp.float32)
-        (s1, s2), _ = lax.scan(body, (zeros, zeros), jnp.arange(bands))
+        (s1, s2), _ = lax.scan(body, (zeros, zeros), jnp.arange(self.count))
+        b, h, w, _ = self.shape
         count = float(b * h * w)
-        mu = _mean_over(jnp.stack([s1 / count, s2 / count]), axis_name)
+        mu = _mean_over(jnp.stack([s1 / count, s2 / count]), self.axis_name)
         return mu[0], jnp.maximum(0.0, mu[1] - mu[0] * mu[0])
 
-    if train:
-        stats: list[tuple[jax.Array, jax.Array]] = []
-        for i in range(nl):
-            stats.append(band_stats(i, stats))
-    else:
-        stats = [(layer[3], layer[4]) for layer in layers]
-
-    @jax.checkpoint
-    def band(t: jax.Array) -> jax.Array:
+    def refine(self, t: jax.Array, stats: Sequence[tuple[jax.Array, jax.Array]]) -> jax.Array:
         """``z + σ(T)`` on band ``t`` (B × tile × W × C)."""
-        s0 = band_start_a[t]
-        rows = lax.dynamic_slice_in_dim(pooled_cols, starts_a[t], nb, axis=1)
-        p = jnp.einsum("rk,bksc->brsc", weights_a[t], rows)  # B × tile × W × C
-        tt = jnp.einsum("ij,brsj->brsi", hm, p)
-        if hk is not None:
+        b, _, w, c = self.shape
+        nl, tile = self.nl, self.tile
+        s0 = self.start[t]
+        rows = lax.dynamic_slice_in_dim(self.pooled_cols, self.row_starts[t], self.nb, axis=1)
+        p = jnp.einsum("rk,bksc->brsc", self.row_weights[t], rows)  # B × tile × W × C
+        tt = jnp.einsum("ij,brsj->brsi", self.hm, p)
+        if self.hk is not None:
             if nl:
-                hid = generator(s0, nl - 1, stats)
+                hid = self.generator(s0, nl - 1, stats)
                 mean, var = stats[nl - 1]
-                hid = _bn_relu(hid, mean, var, layers[nl - 1][1], layers[nl - 1][2], dtype)
+                hid = _bn_relu(hid, mean, var, self.layers[nl - 1][1], self.layers[nl - 1][2],
+                               self.dtype)
             else:
-                hid = lax.dynamic_slice_in_dim(x, s0, tile, axis=1)
-            wt = jnp.einsum("brsk,kn->brsn", hid, hk).reshape(b, tile, w, c, c)
+                hid = lax.dynamic_slice_in_dim(self.x, s0, tile, axis=1)
+            wt = jnp.einsum("brsk,kn->brsn", hid, self.hk).reshape(b, tile, w, c, c)
             tt = tt + jnp.einsum("brsij,brsj->brsi", wt, p)
-        if use_asn:
+        if self.use_asn:
             tt = tt - jnp.mean(tt, axis=-1, keepdims=True)
-        return lax.dynamic_slice_in_dim(z, s0, tile, axis=1) + tt.astype(z.dtype)
-
-    if bands == 1:
-        return band(jnp.int32(0)), stats
-
-    def write(out: jax.Array, t: jax.Array) -> tuple[jax.Array, None]:
-        return lax.dynamic_update_slice_in_dim(out, band(t), band_start_a[t], axis=1), None
-
-    # The output is the scan's carry, updated in place band by band.
-    out, _ = lax.scan(write, jnp.zeros_like(z), jnp.arange(bands))
-    return out, stats
+        return lax.dynamic_slice_in_dim(self.z, s0, tile, axis=1) + tt.astype(self.z.dtype)
 
 
 def _bn_relu(x: jax.Array, mean: jax.Array, var: jax.Array, scale: jax.Array, bias: jax.Array,
