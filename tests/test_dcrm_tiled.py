@@ -106,3 +106,15 @@ def test_interpolation_matrix_is_jax_resize():
         a = dcrm_tiled.interpolation_matrix(20, 7, method)
         ref = jax.image.resize(x, (20, 3), method=method, antialias=False)
         np.testing.assert_allclose(a @ np.asarray(x), ref, rtol=1e-6, atol=1e-6)
+
+
+def test_untiled_switch_and_symbolic_shapes_trace_untiled():
+    """Exporters that cannot lower the band loop trace untiled; a symbolic (batch-polymorphic)
+    shape has no comparable size and stays untiled."""
+    big = (1, 640, 1280, 11)
+    assert dcrm_tiled.use_tiles(big, None)
+    with dcrm_tiled.untiled():
+        assert not dcrm_tiled.use_tiles(big, None) and not dcrm_tiled.use_tiles(big, 8)
+    assert dcrm_tiled.use_tiles(big, None)
+    n = jax.export.symbolic_shape("n")[0]
+    assert not dcrm_tiled.use_tiles((n, 640, 1280, 11), None)

@@ -25,6 +25,7 @@ from jax import lax
 from sfs_jax import files
 from sfs_jax.classes import ClassTable
 from sfs_jax.deploy.artifact import ExportError, load_sidecar, sidecar_path
+from sfs_jax.models import dcrm_tiled
 
 
 def max_pool_by_slices(x: jax.Array, *, window_dimensions: Sequence[int],
@@ -208,7 +209,7 @@ def export_onnx(fn: Callable, spec: jax.ShapeDtypeStruct, path: str | Path,
     try:
         kwargs = {"opset": opset} if opset else {}
         # jax2onnx 0.12 prints debug lines from its conv plugin; keep stdout for our report.
-        with contextlib.redirect_stdout(io.StringIO()):
+        with contextlib.redirect_stdout(io.StringIO()), dcrm_tiled.untiled():
             proto = j2o.to_onnx(simplified(fn, spec), [spec], model_name=path.stem,
                                 input_names=["images"], output_names=["scores", "ids"],
                                 **kwargs)

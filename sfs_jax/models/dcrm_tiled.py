@@ -29,8 +29,9 @@ checkpoints and initial values are the same.
 
 from __future__ import annotations
 
+import contextlib
 import functools
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import flax.linen as nn
@@ -50,10 +51,31 @@ UNTILED_BYTES = 16 << 20
 BN_MOMENTUM, BN_EPSILON = 0.9, 1e-5
 
 
+_untiled = [False]
+
+
+@contextlib.contextmanager
+def untiled() -> Iterator[None]:
+    """Trace DCRM untiled inside the block (converters that cannot lower the band loop, e.g.
+    jax2onnx 0.12 meets ``custom_jvp_call`` inside ``scan``). JAX's tracing caches are keyed on
+    the function, not on this switch, so they are cleared on entry and exit: a function traced
+    tiled before (``jax.export`` of the same model) is traced again."""
+    previous, _untiled[0] = _untiled[0], True
+    jax.clear_caches()
+    try:
+        yield
+    finally:
+        _untiled[0] = previous
+        jax.clear_caches()
+
+
 def use_tiles(shape: Sequence[int], tile: int | None, dtype: Dtype = jnp.float32) -> bool:
     """Whether DCRM on scores of ``shape`` runs tiled: always for an explicit ``tile > 0``,
     never for ``tile == 0``, and for ``None`` where the whole filter tensor would pass
-    :data:`UNTILED_BYTES`."""
+    :data:`UNTILED_BYTES`. Never inside :func:`untiled`, nor for a symbolic (export-time
+    polymorphic) shape, whose size cannot be compared."""
+    if _untiled[0] or not all(isinstance(d, int) for d in shape):
+        return False
     if tile is not None:
         return tile > 0
     b, h, w, c = shape
