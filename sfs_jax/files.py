@@ -107,6 +107,16 @@ def write_json_atomic(path: str | Path, obj: Any) -> Path:
     return write_text_atomic(path, json.dumps(json_safe(obj), indent=2, sort_keys=True) + "\n")
 
 
+def report_json(obj: Any, path: str | Path = "") -> str:
+    """Print ``obj`` as JSON (the scripts' stdout report) and, if ``path`` is given, also write
+    it there atomically; returns the text."""
+    text = json.dumps(json_safe(obj), indent=1)
+    if path:
+        write_text_atomic(path, text + "\n")
+    print(text)
+    return text
+
+
 def append_jsonl(path: str | Path, row: dict) -> None:
     try:
         with open(path, "a") as f:

@@ -99,3 +99,13 @@ def test_conv_bfloat16_compute():
     assert v["params"]["kernel"].dtype == jnp.float32
     ref = _xla(x, v["params"]["kernel"], (1, 1), (1, 1), ((1, 1), (1, 1)))
     np.testing.assert_allclose(y.astype(jnp.float32), ref, rtol=0.05, atol=0.05)
+
+
+@pytest.mark.parametrize("n,k,s", [(7, 3, 2), (8, 3, 2), (9, 1, 2), (10, 7, 1), (6, 7, 2)])
+def test_same_padding_equals_flax_same(n, k, s):
+    """Inception-FCN's 'SAME' convs become explicit (odd pixel last) without changing a value."""
+    x = jnp.asarray(np.random.default_rng(1).standard_normal((1, n, n + 1, 3)), jnp.float32)
+    flax_conv = nn.Conv(4, (k, k), (s, s), padding="SAME")
+    params = flax_conv.init(jax.random.key(0), x)
+    ours = layers.Conv(4, (k, k), (s, s), padding=layers.same_padding((n, n + 1), (k, k), (s, s)))
+    np.testing.assert_allclose(ours.apply(params, x), flax_conv.apply(params, x), atol=1e-5)

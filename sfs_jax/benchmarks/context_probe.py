@@ -18,7 +18,6 @@ Prints one JSON object last; ``--figure PATH`` draws accuracy per feature set.
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from sfs_jax import files
 from sfs_jax.data.synthetic import BRAILLE, NONTRAV_CURB, TRAV_CURB, context_radius, render_scene
 
 
@@ -161,11 +161,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     result = measure((h, w), args.scenes, args.patches, radii)
     if args.figure:
         plot(result, args.figure)
-    text = json.dumps(result, indent=1)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text + "\n")
-    print(text)
+    files.report_json(result, args.json)
     return 0
 
 

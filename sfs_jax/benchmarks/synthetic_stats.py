@@ -14,13 +14,13 @@ run-length histograms.
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sfs_jax import files
 from sfs_jax.classes import SFS_CLASSES
 from sfs_jax.data.synthetic import BRAILLE, GRASS, NONTRAV_CURB, TRAV_CURB, render_scene
 
@@ -114,11 +114,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.figure:
         plot(results, args.figure)
     summary = {"split": args.split, "sizes": [r for r, _ in results]}
-    text = json.dumps(summary, indent=1)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text + "\n")
-    print(text)
+    files.report_json(summary, args.json)
     return 0
 
 

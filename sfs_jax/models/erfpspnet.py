@@ -27,7 +27,15 @@ import jax
 import jax.numpy as jnp
 
 from sfs_jax.models import register
-from sfs_jax.models.layers import ConvBNReLU, Dtype, adaptive_avg_pool, batch_norm, conv, resize
+from sfs_jax.models.layers import (
+    Conv,
+    ConvBNReLU,
+    Dtype,
+    adaptive_avg_pool,
+    batch_norm,
+    conv,
+    resize,
+)
 from sfs_jax.models.ops import max_pool_2x2
 
 #: Dilations of one pass over the stride-8 non-bottleneck-1D blocks (ERFNet runs two passes).
@@ -79,10 +87,10 @@ class NonBottleneck1D(nn.Module):
 
 
 def _conv(features: int, kernel: tuple[int, int], dilation: tuple[int, int], use_bias: bool,
-          dtype: Dtype, name: str) -> nn.Conv:
+          dtype: Dtype, name: str) -> Conv:
     """A 'same' conv with a per-axis dilation (``layers.conv`` dilates both axes alike)."""
     pad = tuple(((k - 1) // 2 * r, (k - 1) // 2 * r) for k, r in zip(kernel, dilation, strict=True))
-    return nn.Conv(features, kernel, padding=pad, kernel_dilation=dilation, use_bias=use_bias,
+    return Conv(features, kernel, padding=pad, kernel_dilation=dilation, use_bias=use_bias,
                    dtype=dtype, param_dtype=jnp.float32,
                    kernel_init=nn.initializers.kaiming_normal(), name=name)
 

@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from sfs_jax.models import register
-from sfs_jax.models.layers import Dtype, conv, resize
+from sfs_jax.models.layers import Conv, Dtype, conv, resize, same_padding
 
 
 class BasicConv(nn.Module):
@@ -36,9 +36,11 @@ class BasicConv(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        x = nn.Conv(self.features, tuple(self.kernel), strides=(self.strides, self.strides),
-                    padding="SAME", use_bias=False, dtype=self.dtype, param_dtype=jnp.float32,
-                    kernel_init=nn.initializers.truncated_normal(0.1), name="conv")(x)
+        kernel, strides = tuple(self.kernel), (self.strides, self.strides)
+        x = Conv(self.features, kernel, strides=strides,
+                 padding=same_padding(x.shape[1:3], kernel, strides), use_bias=False,
+                 dtype=self.dtype, param_dtype=jnp.float32,
+                 kernel_init=nn.initializers.truncated_normal(0.1), name="conv")(x)
         x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-3,
                          axis_name=self.axis_name if train else None, dtype=self.dtype,
                          param_dtype=jnp.float32, name="bn")(x)

@@ -205,6 +205,17 @@ class Conv(nn.Module):
         return y
 
 
+def same_padding(size: Sequence[int], kernel: Sequence[int], strides: Sequence[int]
+                 ) -> tuple[tuple[int, int], ...]:
+    """Flax/TensorFlow ``padding='SAME'`` made explicit for :class:`Conv`: output ``ceil(n/s)``,
+    the odd pixel of padding at the end."""
+    pads = []
+    for n, k, s in zip(size, kernel, strides, strict=True):
+        total = max((-(-int(n) // int(s)) - 1) * int(s) + int(k) - int(n), 0)
+        pads.append((total // 2, total - total // 2))
+    return tuple(pads)
+
+
 def conv(
     features: int,
     kernel: int | Sequence[int] = 3,
