@@ -180,6 +180,8 @@ def test_cli_writes_every_artefact(tmp_path):
     assert [r["step"] for r in rows if "loss" in r] == [1, 2, 3, 4]
     assert all({"loss", "lr", "images_per_s", "grad_norm"} <= set(r) for r in rows if "loss" in r)
     assert [r["step"] for r in rows if "val_miou" in r] == [2, 4]
+    val_iou = [r["val_iou"] for r in rows if "val_miou" in r]  # per-class curves (budget tool)
+    assert all(len(v) == 11 and "Traversable curb" in v for v in val_iou)
     result = json.loads((workdir / "eval.json").read_text())
     assert 0.0 <= result["miou"] <= 1.0 and result["num_images"] == 2
     assert len(result["iou"]) == 11 and "Traversable curb" in result["iou"]

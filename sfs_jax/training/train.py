@@ -186,7 +186,8 @@ def _validate(group: _Group, r: run_lib.Run, state: Any, done: int, bar: Any) ->
         group.best[i] = max(group.best[i], value)
         if group.is_main:
             files.append_jsonl(group.workdirs[i] / "metrics.jsonl",
-                               {"step": done, "val_miou": value})
+                               {"step": done, "val_miou": value,
+                                "val_iou": dict(summary.get("iou", {}))})
             _scalars(group.writers[i], {"val_miou": value}, done)
     bar.write(f"step {done}: val mIoU "
               + " ".join(f"{100 * v:.2f}%" for v in group.last_val if v is not None))
