@@ -62,7 +62,9 @@ def iou_from_confusion_jnp(cm: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def summarize(cm: np.ndarray | jax.Array, class_names: Sequence[str]) -> dict[str, Any]:
-    """A JSON-ready summary: ``{"miou", "iou": {name: iou}, "pixel_accuracy"}``.
+    """A JSON-ready summary: ``{"miou", "iou": {name: iou}, "pixel_accuracy", "confusion"}``
+(``confusion[t][p]``: pixels of true class ``t`` predicted ``p``, class-table order, so that
+which classes are mistaken for which stays readable after the run).
 
     A class absent from both truth and prediction has no IoU: it is reported as ``None`` (JSON
     ``null``), never NaN, so the output is valid strict JSON. ``miou`` is ``None`` only when every
@@ -79,4 +81,5 @@ def summarize(cm: np.ndarray | jax.Array, class_names: Sequence[str]) -> dict[st
         "miou": json_safe(miou),
         "iou": {name: json_safe(float(v)) for name, v in zip(class_names, iou, strict=True)},
         "pixel_accuracy": json_safe(float(np.trace(cm) / total) if total else float("nan")),
+        "confusion": cm.tolist(),
     }

@@ -82,6 +82,8 @@ def test_summarize_is_strict_json_with_none_for_absent():
     assert back["iou"]["c0"] == pytest.approx(ref[0])
     valid = labels != 255
     assert back["pixel_accuracy"] == pytest.approx(np.mean(pred[valid] == labels[valid]))
+    for t, p in ((0, 0), (1, 2), (3, 0)):  # confusion[t][p]: true t predicted p, ignore left out
+        assert back["confusion"][t][p] == int(np.sum((labels == t) & (pred == p)))
     empty = summarize(np.zeros((C, C)), names)
     assert empty["miou"] is None and empty["pixel_accuracy"] is None
     with pytest.raises(ValueError, match="class names"):

@@ -179,6 +179,20 @@ def test_paired_differences_pair_by_seed(tmp_path):
         stats.paired_differences(rows, "nope")
 
 
+def test_curb_confusion_share_from_the_confusion_matrix():
+    names = ["Sidewalk", "Traversable curb", "Non-traversable curb"]
+    # true traversable curb: 6 right, 3 taken for non-traversable, 1 for sidewalk
+    cm = [[5, 0, 0], [1, 6, 3], [0, 2, 8]]
+    ev = {"miou": 0.5, "iou": dict.fromkeys(names, 0.5), "confusion": cm}
+    assert stats.metric_value(ev, "Traversable curb→Non-traversable curb") == pytest.approx(0.3)
+    assert stats.metric_value(ev, "Non-traversable curb→Traversable curb") == pytest.approx(0.2)
+    assert stats.metric_value({"miou": 0.5, "iou": ev["iou"]}, "Sidewalk→Sidewalk") is None
+    ev2 = {**ev, "confusion": [[5, 0, 0], [1, 8, 1], [0, 2, 8]]}
+    out = stats.paired_differences({"a": {0: ev}, "b": {0: ev2}}, "a")
+    assert out["rows"]["b"]["Traversable curb→Non-traversable curb"]["per_seed"] == {
+        0: pytest.approx(-20.0)}
+
+
 # ----------------------------------------------------------------------------- the probe
 
 

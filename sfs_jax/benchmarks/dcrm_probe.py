@@ -66,10 +66,7 @@ def evaluate(apply_fn: Any, z: np.ndarray, y: np.ndarray, names: Sequence[str],
     for s in range(0, len(z), batch):
         pred = jnp.argmax(apply_fn(jnp.asarray(z[s:s + batch], jnp.float32)), -1)
         cm += np.asarray(metrics.confusion_matrix(pred, jnp.asarray(y[s:s + batch], jnp.int32), c))
-    iou, miou = metrics.iou_from_confusion(cm)
-    return {"miou": float(miou), "iou": {n: float(v) for n, v in zip(names, np.asarray(iou),
-                                                                      strict=True)},
-            "num_images": int(len(z))}
+    return {**metrics.summarize(cm, names), "num_images": int(len(z))}
 
 
 def train_variant(variant: str, seed: int, train: tuple[np.ndarray, np.ndarray],

@@ -24,7 +24,9 @@ import numpy as np
 
 from sfs_jax.studies.aggregate import RunResult, load_results
 
-METRICS = ("miou", "Traversable curb", "Non-traversable curb")
+TRAV, NONTRAV = "Traversable curb", "Non-traversable curb"
+#: Default metrics: mIoU, both curbs' IoU, and how often each curb is taken for the other.
+METRICS = ("miou", TRAV, NONTRAV, f"{TRAV}→{NONTRAV}", f"{NONTRAV}→{TRAV}")
 
 
 def t_interval(diffs: Sequence[float], level: float = 0.95) -> dict[str, Any]:
@@ -42,8 +44,21 @@ def t_interval(diffs: Sequence[float], level: float = 0.95) -> dict[str, Any]:
     return {"mean": mean, "sd": sd, "n": n, "lo": mean - half, "hi": mean + half, "t": t}
 
 
+def confusion_share(evaluation: Mapping[str, Any], truth: str, predicted: str) -> float | None:
+    """Share of the ``truth`` pixels predicted ``predicted`` (``eval.json``'s ``confusion``, in
+    the order of its ``iou``); None without a confusion matrix or a ``truth`` pixel."""
+    names, cm = list(evaluation.get("iou") or {}), evaluation.get("confusion")
+    if cm is None or truth not in names or predicted not in names:
+        return None
+    row = cm[names.index(truth)]
+    return float(row[names.index(predicted)]) / sum(row) if sum(row) else None
+
+
 def metric_value(evaluation: Mapping[str, Any], metric: str) -> float | None:
-    """``'miou'`` or a class name of ``eval.json``'s ``iou`` (NaN / absent → None)."""
+    """``'miou'``, a class name of ``eval.json``'s ``iou``, or ``'A→B'``: the share of class A's
+    pixels predicted B (:func:`confusion_share`). NaN / absent → None."""
+    if "→" in metric:
+        return confusion_share(evaluation, *metric.split("→", 1))
     v = evaluation.get("miou") if metric == "miou" else (evaluation.get("iou") or {}).get(metric)
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return None
@@ -88,7 +103,8 @@ def paired_differences(rows: Mapping[str, Mapping[int, Mapping[str, Any]]], base
 
 def to_markdown(paired: Mapping[str, Any]) -> str:
     metrics = paired["metrics"]
-    lines = [f"Paired difference to **{paired['baseline']}** (IoU points, mean [95 % t-interval],"
+    lines = [f"Paired difference to **{paired['baseline']}** (points ×100 of IoU, or of the share "
+             "of A's pixels predicted B for A→B; mean [95 % t-interval],"
              " n seeds)", "", "| row | " + " | ".join(metrics) + " |",
              "|---|" + "---|" * len(metrics)]
     for label, per in paired["rows"].items():
@@ -126,7 +142,7 @@ def plot_paired(paired: Mapping[str, Any], path: str | Path) -> Path:
         ax.axhline(0, color="grey", lw=1, ls="--")
         ax.set_xticks(range(len(labels)), labels, rotation=20, fontsize=7)
         ax.set_title(f"{m}: row − {paired['baseline']}", fontsize=9)
-        ax.set_ylabel("IoU points")
+        ax.set_ylabel("points")
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)
