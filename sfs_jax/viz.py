@@ -38,7 +38,7 @@ def overlay(image: np.ndarray, label: np.ndarray, colors: np.ndarray, alpha: flo
     return np.clip(out + 0.5, 0, 255).astype(np.uint8)
 
 
-def _save(fig: plt.Figure, out_path: str | Path, dpi: int, layout: bool = True) -> Path:
+def save_figure(fig: plt.Figure, out_path: str | Path, dpi: int, layout: bool = True) -> Path:
     """Write ``fig`` (creating the folder) and free it: figures are never left open."""
     if layout:
         fig.tight_layout()
@@ -83,7 +83,7 @@ def plot_training_curves(metrics_path: str | Path, out_path: str | Path) -> Path
         ax.set_title(title)
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
-    return _save(fig, out_path, dpi=110)
+    return save_figure(fig, out_path, dpi=110)
 
 
 def plot_class_iou(iou: Mapping[str, float | None], out_path: str | Path,
@@ -105,7 +105,7 @@ def plot_class_iou(iou: Mapping[str, float | None], out_path: str | Path,
     ax.set_xlim(0, 105)
     ax.set_xlabel("IoU (%)")
     ax.set_title(title)
-    return _save(fig, out_path, dpi=110)
+    return save_figure(fig, out_path, dpi=110)
 
 
 def class_legend(fig: plt.Figure, names: Sequence[str], colors: np.ndarray,
@@ -148,7 +148,7 @@ def plot_prediction_grid(images: Sequence[np.ndarray], labels: Sequence[np.ndarr
     if class_names is not None:
         class_legend(fig, class_names, colors)
         fig.tight_layout(rect=(0, legend_in / height, 1, 1))
-    return _save(fig, out_path, dpi=100, layout=class_names is None)
+    return save_figure(fig, out_path, dpi=100, layout=class_names is None)
 
 
 def legend_strip(ids: np.ndarray, names: Sequence[str], colors: np.ndarray, width: int,

@@ -106,12 +106,7 @@ def plot(runs: Sequence[dict[str, Any]], classes: Sequence[str], path: str | Pat
         ax.set_xlabel("step")
         ax.grid(alpha=0.3)
     axes[0][0].legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return viz.save_figure(fig, path, dpi=110)
 
 
 @files.one_line_errors

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sfs_jax import files
+from sfs_jax import files, viz
 from sfs_jax.studies.stats import NONTRAV, TRAV
 
 
@@ -61,9 +61,6 @@ def to_markdown(labelled: Sequence[tuple[str, Mapping[str, Any]]], classes: Sequ
 
 
 def plot_heatmap(evaluation: Mapping[str, Any], title: str, path: str | Path) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     names, shares = row_shares(evaluation)
@@ -79,12 +76,7 @@ def plot_heatmap(evaluation: Mapping[str, Any], title: str, path: str | Path) ->
     ax.set_xlabel("predicted")
     ax.set_ylabel("true")
     ax.set_title(f"{title}: % of each true class's pixels", fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return viz.save_figure(fig, path, dpi=110)
 
 
 @files.one_line_errors
