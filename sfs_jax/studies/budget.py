@@ -19,14 +19,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-from sfs_jax import files, viz  # noqa: E402
-
-CURBS = ("Traversable curb", "Non-traversable curb")
+from sfs_jax import files, viz
+from sfs_jax.studies.confusion import NONTRAV, TRAV
 
 
 def val_curve(workdir: str | Path) -> list[dict[str, Any]]:
@@ -64,14 +58,14 @@ def summarise_run(workdir: str | Path, label: str, fraction: float, tol: float,
     if not curve:
         raise ValueError(f"{Path(workdir) / 'metrics.jsonl'}: no val evaluation yet")
     steps = [int(r["step"]) for r in curve]
+    miou = [float(r["val_miou"]) for r in curve]
     config = files.read_json(Path(workdir) / "config.json") or {}
     planned = (config.get("train") or {}).get("steps")
-    result = plateau(steps, [float(r["val_miou"]) for r in curve], fraction, tol)
     per_class = {c: [(r.get("val_iou") or {}).get(c) for r in curve] for c in classes}
     return {"label": label, "workdir": str(workdir), "planned_steps": planned,
-            "complete": planned is not None and steps[-1] >= int(planned), **result,
-            "curve": {"step": steps, "miou": [float(r["val_miou"]) for r in curve],
-                      **per_class}}
+            "complete": planned is not None and steps[-1] >= int(planned),
+            **plateau(steps, miou, fraction, tol),
+            "curve": {"step": steps, "miou": miou, **per_class}}
 
 
 def to_markdown(runs: Sequence[dict[str, Any]]) -> str:
@@ -93,6 +87,8 @@ def to_markdown(runs: Sequence[dict[str, Any]]) -> str:
 
 
 def plot(runs: Sequence[dict[str, Any]], classes: Sequence[str], path: str | Path) -> Path:
+    import matplotlib.pyplot as plt  # viz has chosen the Agg backend
+
     panels = ["miou", *classes]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
     for ax, key in zip(axes[0], panels, strict=True):
@@ -117,7 +113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="folder for budget.{json,md,png}")
     p.add_argument("--fraction", type=float, default=0.25)
     p.add_argument("--tol", type=float, default=0.5, help="points of mIoU")
-    p.add_argument("--classes", nargs="*", default=list(CURBS))
+    p.add_argument("--classes", nargs="*", default=[TRAV, NONTRAV])
     args = p.parse_args(argv)
     labels = args.labels or [Path(w).name for w in args.workdirs]
     if len(labels) != len(args.workdirs):

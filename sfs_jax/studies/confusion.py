@@ -21,18 +21,29 @@ from typing import Any
 import numpy as np
 
 from sfs_jax import files, viz
-from sfs_jax.studies.stats import NONTRAV, TRAV
+
+TRAV, NONTRAV = "Traversable curb", "Non-traversable curb"
+
+
+def labelled_confusion(evaluation: Mapping[str, Any]) -> tuple[list[str], np.ndarray | None]:
+    """``eval.json``'s class names (the order of its ``iou``) and its confusion matrix (rows
+    true, columns predicted), ``None`` for an evaluation written before it was kept."""
+    names, cm = list(evaluation.get("iou") or {}), evaluation.get("confusion")
+    if cm is None:
+        return names, None
+    cm = np.asarray(cm, np.float64)
+    if cm.shape != (len(names), len(names)):
+        raise ValueError(f"confusion of shape {cm.shape} for {len(names)} classes")
+    return names, cm
 
 
 def row_shares(evaluation: Mapping[str, Any]) -> tuple[list[str], np.ndarray]:
     """Class names and the confusion matrix with each true-class row divided by its sum (a row
     without pixels stays zero)."""
-    names, cm = list(evaluation.get("iou") or {}), evaluation.get("confusion")
+    names, cm = labelled_confusion(evaluation)
     if cm is None:
-        raise ValueError("no 'confusion' in the evaluation (written by sfs_jax ≥ 0.1 evaluate)")
-    cm = np.asarray(cm, np.float64)
-    if cm.shape != (len(names), len(names)):
-        raise ValueError(f"confusion of shape {cm.shape} for {len(names)} classes")
+        raise ValueError("no 'confusion' in the evaluation (older eval.json files lack it: "
+                         "python -m sfs_jax.evaluate writes it again)")
     sums = cm.sum(axis=1, keepdims=True)
     return names, np.divide(cm, sums, out=np.zeros_like(cm), where=sums > 0)
 

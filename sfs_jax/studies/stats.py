@@ -22,9 +22,10 @@ from typing import Any
 
 import numpy as np
 
+from sfs_jax import viz
 from sfs_jax.studies.aggregate import RunResult, load_results
+from sfs_jax.studies.confusion import NONTRAV, TRAV, labelled_confusion
 
-TRAV, NONTRAV = "Traversable curb", "Non-traversable curb"
 #: Default metrics: mIoU, both curbs' IoU, and how often each curb is taken for the other.
 METRICS = ("miou", TRAV, NONTRAV, f"{TRAV}→{NONTRAV}", f"{NONTRAV}→{TRAV}")
 
@@ -47,11 +48,11 @@ def t_interval(diffs: Sequence[float], level: float = 0.95) -> dict[str, Any]:
 def confusion_share(evaluation: Mapping[str, Any], truth: str, predicted: str) -> float | None:
     """Share of the ``truth`` pixels predicted ``predicted`` (``eval.json``'s ``confusion``, in
     the order of its ``iou``); None without a confusion matrix or a ``truth`` pixel."""
-    names, cm = list(evaluation.get("iou") or {}), evaluation.get("confusion")
+    names, cm = labelled_confusion(evaluation)
     if cm is None or truth not in names or predicted not in names:
         return None
     row = cm[names.index(truth)]
-    return float(row[names.index(predicted)]) / sum(row) if sum(row) else None
+    return float(row[names.index(predicted)] / row.sum()) if row.sum() else None
 
 
 def metric_value(evaluation: Mapping[str, Any], metric: str) -> float | None:
@@ -121,10 +122,7 @@ def to_markdown(paired: Mapping[str, Any]) -> str:
 
 def plot_paired(paired: Mapping[str, Any], path: str | Path) -> Path:
     """One panel per metric: every seed's difference (dots) and the mean with its interval."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # viz has chosen the Agg backend
 
     metrics, labels = paired["metrics"], list(paired["rows"])
     fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
@@ -143,11 +141,7 @@ def plot_paired(paired: Mapping[str, Any], path: str | Path) -> Path:
         ax.set_xticks(range(len(labels)), labels, rotation=20, fontsize=7)
         ax.set_title(f"{m}: row − {paired['baseline']}", fontsize=9)
         ax.set_ylabel("points")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return viz.save_figure(fig, path, dpi=110)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
