@@ -252,6 +252,11 @@ def test_cached_probe_writes_paired_evals(vanilla_workdir, tmp_path, capsys):
     paired = json.loads((out / "paired.json").read_text())
     assert set(paired["rows"]) == {"DCRM", "conv"}
     assert paired["rows"]["DCRM"]["miou"]["n"] == 1
+    stats.main([str(out), "--baseline", "conv", "--name", "paired_vs_conv"])
+    vs_conv = json.loads((out / "paired_vs_conv.json").read_text())
+    assert vs_conv["baseline"] == "conv" and set(vs_conv["rows"]) == {"DCRM"}
+    assert (out / "paired_vs_conv.md").is_file() and (out / "paired_vs_conv.png").is_file()
+    assert json.loads((out / "paired.json").read_text()) == paired  # not overwritten
 
 
 # ----------------------------------------------------------------------------- measurements

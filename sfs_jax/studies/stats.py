@@ -5,9 +5,10 @@ For a row R and the baseline B run with the same seeds, the paired difference of
 (sample sd, ddof = 1). Pairing removes what the seed shares between rows (initial weights and
 data order, see tests/test_study.py), so it is tighter than comparing the rows' means.
 
-    python -m sfs_jax.studies.stats SWEEP_DIR --baseline vanilla [--split test]
+    python -m sfs_jax.studies.stats SWEEP_DIR --baseline vanilla [--split test] [--name STEM]
 
-writes ``paired[_SPLIT].{json,md,png}`` next to ``sweep.json`` and prints the JSON last.
+writes ``STEM.{json,md,png}`` (default ``paired[_SPLIT]``) next to ``sweep.json`` and prints the
+JSON last; a second baseline needs its own ``--name``, or it overwrites the first's files.
 """
 
 from __future__ import annotations
@@ -152,6 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="an eval.json that is the baseline of every seed (e.g. a frozen net's)")
     p.add_argument("--split", default=None)
     p.add_argument("--metrics", nargs="+", default=list(METRICS))
+    p.add_argument("--name", default="",
+                   help="stem of the output files (default: paired[_SPLIT])")
     args = p.parse_args(argv)
     sweep_dir = Path(args.sweep_dir)
     results, _ = load_results(sweep_dir, args.split)
@@ -160,7 +163,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         fixed = json.loads(Path(args.baseline_eval).read_text())
         rows[args.baseline] = {s: fixed for seeds in rows.values() for s in seeds}
     paired = paired_differences(rows, args.baseline, args.metrics)
-    stem = "paired" + (f"_{args.split}" if args.split else "")
+    stem = args.name or "paired" + (f"_{args.split}" if args.split else "")
     (sweep_dir / f"{stem}.json").write_text(json.dumps(paired, indent=1) + "\n")
     (sweep_dir / f"{stem}.md").write_text(to_markdown(paired))
     plot_paired(paired, sweep_dir / f"{stem}.png")
