@@ -41,3 +41,29 @@ def test_cli_times_every_part(capsys):
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert out["height"] == 16 and len(out["ms"]) == 9
     assert all(v > 0 for v in out["ms"].values())
+
+
+def test_train_steps_time_the_same_gradient_at_every_tile(capsys):
+    steps = bench_dcrm.train_steps(2, 12, 16, 5, 4, 4, [None, 0, 3])
+    assert list(steps) == ["DCRM train step, tile=auto (untiled)",
+                           "DCRM train step, tile=0 (untiled)",
+                           "DCRM train step, tile=3 (3 rows per band)"]
+    grads = [fn(*args) for fn, args in steps.values()]
+    for g in grads[1:]:
+        for a, b in zip(jax.tree_util.tree_leaves(grads[0]), jax.tree_util.tree_leaves(g),
+                        strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert bench_dcrm.main(["--height", "12", "--width", "16", "--hidden", "4", "--pool", "4",
+                            "--runs", "1", "--warmup", "0", "--batch", "2",
+                            "--train-tiles", "auto", "3"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["train_batch"] == 2
+    assert {k for k in out["ms"] if k.startswith("DCRM train")} == {
+        "DCRM train step, tile=auto (untiled)", "DCRM train step, tile=3 (3 rows per band)"}
+
+
+def test_train_tiles_reject_a_bad_value():
+    import pytest
+
+    with pytest.raises(SystemExit):
+        bench_dcrm.parse_args(["--train-tiles", "wide"])

@@ -5,14 +5,18 @@ the ≤ 3 % overhead target is reachable at all. This times each part of the mod
 scores (the generator's 3×3 conv, PUDF's pool + upsample, the 1×1 conv to C² channels and the
 per-pixel mat-vec, the whole module) and two ways of applying the filter without materialising
 the C² tensor ``W`` (block-wise for nearest upsampling; an outer product), so the conclusion in
-``docs/BENCHMARKS.md`` can be re-checked on any machine. Prints a table, then one JSON object
-(milliseconds, medians of ``--runs``).
+``docs/BENCHMARKS.md`` can be re-checked on any machine. ``--train-tiles auto 0 2 …`` also
+times the module's training step (forward and backward, batch statistics) at each band height
+of :mod:`sfs_jax.models.dcrm_tiled` (``auto``: the size rule's choice, ``0``: untiled), in
+rotating rounds, since which one wins in training depends on the machine and the size. Prints a
+table, then one JSON object (milliseconds, medians of ``--runs``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import statistics
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -20,8 +24,8 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from sfs_jax.models import dcrm
-from sfs_jax.timing import time_fn
+from sfs_jax.models import dcrm, dcrm_tiled
+from sfs_jax.timing import sync_call, time_fn
 
 
 def _conv3x3(z: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -84,6 +88,59 @@ def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
     return {name: (jax.jit(fn), args) for name, (fn, args) in out.items()}
 
 
+def tile_label(tile: int | None, shape: Sequence[int]) -> str:
+    """``tile=…`` with what it means at ``shape`` (B, H, W, C): rows per band, or untiled."""
+    if not dcrm_tiled.use_tiles(shape, tile):
+        return f"tile={'auto' if tile is None else tile} (untiled)"
+    rows = dcrm_tiled.choose_tile(*shape) if tile is None else min(tile, shape[1])
+    return f"tile={'auto' if tile is None else tile} ({rows} rows per band)"
+
+
+def train_steps(batch: int, height: int, width: int, num_classes: int, hidden: int, pool: int,
+                tiles: Sequence[int | None]) -> dict[str, tuple[Callable[..., Any], tuple]]:
+    """Label → (jitted gradient of a linear loss of DCRM in training mode, arguments) per tile."""
+    c = num_classes
+    keys = jax.random.split(jax.random.key(1), 3)
+    z = jax.random.normal(keys[0], (batch, height, width, c))
+    target = jax.random.normal(keys[1], z.shape)
+    out = {}
+    for tile in tiles:
+        module = dcrm.DCRM(c, hidden=(hidden,), pool=pool, tile=tile)
+        variables = jax.tree_util.tree_map(lambda x: x + 0.01, module.init(keys[2], z))
+
+        def loss(params, z, module=module, stats=variables["batch_stats"]):
+            refined, _ = module.apply({"params": params, "batch_stats": stats}, z, train=True,
+                                      mutable=["batch_stats"])
+            return jnp.vdot(refined, target)
+
+        out[f"DCRM train step, {tile_label(tile, z.shape)}"] = (
+            jax.jit(jax.grad(loss, argnums=(0, 1))), (variables["params"], z))
+    return out
+
+
+def time_rotating(fns: dict[str, tuple[Callable[..., Any], tuple]], warmup: int, runs: int
+                  ) -> dict[str, float]:
+    """Median seconds per call of each function, called in turn in rotating order per round, so
+    that a change of machine load falls on all of them alike."""
+    names = list(fns)
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for r in range(warmup + runs):
+        for name in names[r % len(names):] + names[:r % len(names)]:
+            fn, args = fns[name]
+            t = sync_call(fn, *args)
+            if r >= warmup:
+                times[name].append(t)
+    return {n: statistics.median(ts) for n, ts in times.items()}
+
+
+def _tile(text: str) -> int | None:
+    if text == "auto":
+        return None
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"a tile is 'auto' or rows >= 0, got '{text}'")
+    return int(text)
+
+
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m sfs_jax.benchmarks.dcrm",
                                 description=__doc__.split("\n")[0])
@@ -94,9 +151,13 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--pool", type=int, default=20)
     p.add_argument("--runs", type=int, default=5)
     p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--batch", type=int, default=1, help="images per call of the training step")
+    p.add_argument("--train-tiles", nargs="*", type=_tile, default=[],
+                   help="time the training step at these tiles ('auto', 0 = untiled, rows)")
     args = p.parse_args(list(argv))
-    if min(args.height, args.width, args.num_classes, args.hidden, args.pool, args.runs) < 1:
-        p.error("sizes, --pool and --runs must be >= 1")
+    if min(args.height, args.width, args.num_classes, args.hidden, args.pool, args.runs,
+           args.batch) < 1:
+        p.error("sizes, --batch, --pool and --runs must be >= 1")
     return args
 
 
@@ -111,6 +172,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         ms = 1e3 * time_fn(fn, *fn_args, warmup=args.warmup, runs=args.runs)["median"]
         result["ms"][name] = ms
         print(f"{name:45s} {ms:9.1f} ms", flush=True)
+    if args.train_tiles:
+        steps = train_steps(args.batch, args.height, args.width, args.num_classes, args.hidden,
+                            args.pool, args.train_tiles)
+        result["train_batch"] = args.batch
+        for name, seconds in time_rotating(steps, args.warmup, args.runs).items():
+            result["ms"][name] = 1e3 * seconds
+            print(f"{name:45s} {1e3 * seconds:9.1f} ms (batch {args.batch})", flush=True)
     print(json.dumps(result))
     return 0
 
