@@ -35,5 +35,7 @@ def test_cli_writes_table_and_heatmaps(tmp_path, capsys):
     assert "| run | Traversable curb | Traversable curb 60.0 %, Non-traversable curb 30.0 %, " \
            "Sidewalk 10.0 % |" in capsys.readouterr().out
     assert (out / "confusion.md").is_file() and (out / "confusion_run.png").stat().st_size > 0
+    assert confusion.main([str(path), "--labels", "vanilla 3200/test", "--out", str(out)]) == 0
+    assert (out / "confusion_vanilla_3200_test.png").is_file()  # a file-safe name
     assert confusion.main([str(tmp_path / "missing.json")]) == 1
     assert "missing.json" in capsys.readouterr().err

@@ -8,7 +8,8 @@ or sidewalk beside it is a localisation failure of a thin class.
         [--classes "Traversable curb" …] [--out DIR]
 
 prints, per file and class, the shares of the class's pixels predicted as each class (≥ 1 %),
-and with ``--out`` writes ``confusion.md`` and one heatmap per file (``confusion_<label>.png``).
+and with ``--out`` writes ``confusion.md`` and one heatmap per file (``confusion_<label>.png``,
+the label made file-safe: ``vanilla 3200`` → ``confusion_vanilla_3200.png``).
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from sfs_jax import files, viz
+from sfs_jax.studies.naming import safe_name
 
 TRAV, NONTRAV = "Traversable curb", "Non-traversable curb"
 
@@ -116,7 +118,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.out:
         files.write_text_atomic(Path(args.out) / "confusion.md", text)
         for label, ev in labelled:
-            plot_heatmap(ev, label, Path(args.out) / f"confusion_{label}.png")
+            plot_heatmap(ev, label, Path(args.out) / f"confusion_{safe_name(label)}.png")
     return 0
 
 
