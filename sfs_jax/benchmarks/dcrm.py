@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from sfs_jax.models import dcrm, dcrm_tiled
-from sfs_jax.timing import sync_call, time_fn
+from sfs_jax.timing import time_fn, time_interleaved
 
 
 def _conv3x3(z: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -90,10 +90,11 @@ def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
 
 def tile_label(tile: int | None, shape: Sequence[int]) -> str:
     """``tile=…`` with what it means at ``shape`` (B, H, W, C): rows per band, or untiled."""
+    name = f"tile={'auto' if tile is None else tile}"
     if not dcrm_tiled.use_tiles(shape, tile):
-        return f"tile={'auto' if tile is None else tile} (untiled)"
+        return f"{name} (untiled)"
     rows = dcrm_tiled.choose_tile(*shape) if tile is None else min(tile, shape[1])
-    return f"tile={'auto' if tile is None else tile} ({rows} rows per band)"
+    return f"{name} ({rows} rows per band)"
 
 
 def train_steps(batch: int, height: int, width: int, num_classes: int, hidden: int, pool: int,
@@ -116,21 +117,6 @@ def train_steps(batch: int, height: int, width: int, num_classes: int, hidden: i
         out[f"DCRM train step, {tile_label(tile, z.shape)}"] = (
             jax.jit(jax.grad(loss, argnums=(0, 1))), (variables["params"], z))
     return out
-
-
-def time_rotating(fns: dict[str, tuple[Callable[..., Any], tuple]], warmup: int, runs: int
-                  ) -> dict[str, float]:
-    """Median seconds per call of each function, called in turn in rotating order per round, so
-    that a change of machine load falls on all of them alike."""
-    names = list(fns)
-    times: dict[str, list[float]] = {n: [] for n in names}
-    for r in range(warmup + runs):
-        for name in names[r % len(names):] + names[:r % len(names)]:
-            fn, args = fns[name]
-            t = sync_call(fn, *args)
-            if r >= warmup:
-                times[name].append(t)
-    return {n: statistics.median(ts) for n, ts in times.items()}
 
 
 def _tile(text: str) -> int | None:
@@ -176,9 +162,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         steps = train_steps(args.batch, args.height, args.width, args.num_classes, args.hidden,
                             args.pool, args.train_tiles)
         result["train_batch"] = args.batch
-        for name, seconds in time_rotating(steps, args.warmup, args.runs).items():
-            result["ms"][name] = 1e3 * seconds
-            print(f"{name:45s} {1e3 * seconds:9.1f} ms (batch {args.batch})", flush=True)
+        for name, seconds in time_interleaved(steps, args.runs, args.warmup).items():
+            ms = 1e3 * statistics.median(seconds)
+            result["ms"][name] = ms
+            print(f"{name:45s} {ms:9.1f} ms (batch {args.batch})", flush=True)
     print(json.dumps(result))
     return 0
 
