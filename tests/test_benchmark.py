@@ -95,3 +95,16 @@ def test_seeds_benchmark_reports_vmapped_against_sequential(capsys):
         assert out[f"{batching}_images_per_s"] == pytest.approx(
             4e3 / out[f"{batching}_ms_per_step"])
     assert out["latency_ms"] == out[f"{out['best_batching']}_ms_per_step"]
+
+
+def test_dcrm_train_benchmark_times_both_networks_on_one_batch(capsys):
+    assert benchmark.main(["--what", "dcrm-train", "--runs", "2", "--warmup", "1",
+                           "--config.model.name=tiny_bench", "--config.model.dcrm.hidden=(4,)",
+                           "--config.data.crop=(16,16)", "--config.data.batch_size=2",
+                           "--config.data.synthetic_size=(16,16)"]) == 0
+    out = last_json(capsys)
+    assert (out["what"], out["batch"], out["height"], out["dcrm_tiled"]) == (
+        "dcrm-train", 2, 16, False)
+    assert out["dcrm_to_vanilla"] == pytest.approx(out["dcrm_ms_per_step"]
+                                                   / out["vanilla_ms_per_step"])
+    assert out["vanilla_ms_per_step"] > 0 and out["latency_ms"] == out["dcrm_ms_per_step"]

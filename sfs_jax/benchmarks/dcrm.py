@@ -88,10 +88,11 @@ def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
     return {name: (jax.jit(fn), args) for name, (fn, args) in out.items()}
 
 
-def tile_label(tile: int | None, shape: Sequence[int]) -> str:
-    """``tile=…`` with what it means at ``shape`` (B, H, W, C): rows per band, or untiled."""
+def tile_label(tile: int | None, shape: Sequence[int], train: bool = True) -> str:
+    """``tile=…`` with what it means at ``shape`` (B, H, W, C), in training by default: rows per
+    band, or untiled."""
     name = f"tile={'auto' if tile is None else tile}"
-    if not dcrm_tiled.use_tiles(shape, tile):
+    if not dcrm_tiled.use_tiles(shape, tile, train=train):
         return f"{name} (untiled)"
     rows = dcrm_tiled.choose_tile(*shape) if tile is None else min(tile, shape[1])
     return f"{name} ({rows} rows per band)"

@@ -26,6 +26,10 @@ program, with ``train.seed_batching`` 'vmap' and 'map', against S steps of one s
 sequential runs do), timed in rotating rounds; the ratios are the throughput gains
 (``latency_ms`` / ``fps`` are then the faster batching's, images of all seeds counted).
 
+``--what dcrm-train`` times one training step of the config's network with DCRM against the
+same network without it (same batch, rotating rounds; ``dcrm_tiled`` says whether the size rule
+ran DCRM in bands): what DCRM costs a training run at this size.
+
 It prints a table, then ONE JSON object as the last line (``model``, ``height``, ``width``,
 ``batch``, ``latency_ms``, ``fps`` and the rest; ``vanilla`` and ``dcrm_overhead`` with
 ``--compare-vanilla``).
@@ -83,7 +87,7 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, ml_collections.
     p.add_argument("--matmul-size", type=int, default=2048,
                    help="size of the float32 matmul timed as the machine's ceiling (0: skip)")
     p.add_argument("--num-classes", type=int, help="default: the config's class table")
-    p.add_argument("--what", choices=("model", "loader", "seeds"), default="model")
+    p.add_argument("--what", choices=("model", "loader", "seeds", "dcrm-train"), default="model")
     p.add_argument("--seeds", type=int, default=5, help="seeds trained at once (--what seeds)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(rest)
@@ -253,6 +257,11 @@ def format_table(result: dict[str, Any]) -> str:
                          f"({result[f'{b}_images_per_s']:.1f} img/s, "
                          f"{result[f'{b}_speedup']:.2f}× sequential)")
         return "\n".join(lines)
+    if result.get("what") == "dcrm-train":
+        return (f"{result['model']} training step, batch {result['batch']}, {result['height']}×"
+                f"{result['width']}: vanilla {result['vanilla_ms_per_step']:.0f} ms, + DCRM "
+                f"({'tiled' if result['dcrm_tiled'] else 'untiled'}) "
+                f"{result['dcrm_ms_per_step']:.0f} ms ({result['dcrm_to_vanilla']:.2f}×)")
     rows = [("DCRM" if result["dcrm"]["enabled"] else "vanilla", result)]
     if "vanilla" in result:
         rows.append(("vanilla", result["vanilla"]))
@@ -284,6 +293,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             result = training.benchmark_loader(config, args)
         elif args.what == "seeds":
             result = training.benchmark_seeds(config, args)
+        elif args.what == "dcrm-train":
+            result = training.benchmark_dcrm_train(config, args)
         else:
             from sfs_jax import classes
 

@@ -1,6 +1,7 @@
-"""Training-side benchmarks: the input pipeline against the step (``--what loader``) and
-several seeds in one program against sequential runs (``--what seeds``); both are reached
-through ``python -m sfs_jax.benchmark``."""
+"""Training-side benchmarks: the input pipeline against the step (``--what loader``), several
+seeds in one program against sequential runs (``--what seeds``), and the training step with
+DCRM against without (``--what dcrm-train``); all are reached through
+``python -m sfs_jax.benchmark``."""
 
 from __future__ import annotations
 
@@ -115,6 +116,42 @@ def benchmark_seeds(config: ml_collections.ConfigDict, args: argparse.Namespace
                   runs=args.runs, device={"platform": jax.devices()[0].platform,
                                           "count": jax.device_count()})
     return result
+
+
+def benchmark_dcrm_train(config: ml_collections.ConfigDict, args: argparse.Namespace
+                         ) -> dict[str, Any]:
+    """One training step of the config's network with DCRM against the same network without it,
+    on the same batch, in rotating rounds: what DCRM costs a training run at this size."""
+    from sfs_jax import data as data_lib
+    from sfs_jax import run as run_lib
+    from sfs_jax.models import dcrm_tiled
+    from sfs_jax.timing import time_interleaved
+
+    batch = next(iter(data_lib.make_train_loader(config.data, config.seed, num_steps=1)))
+    candidates, states = {}, {}
+    for name, enabled in (("dcrm", True), ("vanilla", False)):
+        run = run_lib.build_run(config_lib.apply_overrides(config,
+                                                           {"model.dcrm.enabled": enabled}))
+        placed, key = run.engine.put_batch(batch), jax.random.key(args.seed)
+        states[name] = run.state
+
+        def step(name=name, engine=run.engine, placed=placed, key=key) -> Any:
+            states[name], metrics = engine.train_step(states[name], placed, key)
+            return metrics
+
+        candidates[name] = (step, ())
+    times = time_interleaved(candidates, runs=args.runs, warmup=args.warmup)
+    seconds = {name: statistics.median(ts) for name, ts in times.items()}
+    bs = int(config.data.batch_size)
+    shape = (bs, int(config.data.crop[0]), int(config.data.crop[1]),
+             len(data_lib.class_table(config.data)))
+    return {"what": "dcrm-train", "model": config.model.name, "batch": bs,
+            "height": shape[1], "width": shape[2],
+            "dcrm_tiled": dcrm_tiled.use_tiles(shape, None, train=True),
+            "dcrm_ms_per_step": 1e3 * seconds["dcrm"],
+            "vanilla_ms_per_step": 1e3 * seconds["vanilla"],
+            "dcrm_to_vanilla": seconds["dcrm"] / seconds["vanilla"],
+            "latency_ms": 1e3 * seconds["dcrm"], "fps": bs / seconds["dcrm"], "runs": args.runs}
 
 
 # ----------------------------------------------------------------------------- output

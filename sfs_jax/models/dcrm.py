@@ -17,11 +17,12 @@ learned ``conv_kernel``×``conv_kernel`` convolution on ``z``, no pooling, ASN k
 ``filter='static'`` keeps the pooling and replaces the generator by one learned C×C matrix shared
 by all pixels (not the paper's). Both are zero-initialised.
 
-Memory, not arithmetic, bounds DCRM at full resolution. The filter tensor ``W`` (the 1×1 conv's
-output, C² values per pixel) is materialised once: 396 MB in float32 at 640×1280 with C = 11; the
-reshape and the per-pixel mat-vec fuse into one pass that reads it (see :class:`FilterHead` for
-the bias). Fusing the conv into that pass as well (a broadcast multiply-reduce) removes ``W`` but
-ran several times slower on CPU. ``placement='head'`` (DCRM at the net's stride) shrinks it 64× at
+Memory, not arithmetic, bounds DCRM at full resolution. Written as above, the filter tensor
+``W`` (the 1×1 conv's output, C² values per pixel) would be 396 MB in float32 at 640×1280 with
+C = 11. It is never formed where shapes are static: :class:`FilterHead` takes the product on the
+pooled grid (:mod:`~sfs_jax.models.dcrm_factored`), and large maps run in row bands
+(:mod:`~sfs_jax.models.dcrm_tiled`, chosen by size) so that the generator's full-size features
+are not kept either. ``placement='head'`` (DCRM at the net's stride) shrinks everything 64× at
 stride 8. ``python -m sfs_jax.models --summary`` prints the compiled footprint of both placements.
 """
 
@@ -35,7 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sfs_jax.models import dcrm_tiled
+from sfs_jax.models import dcrm_factored, dcrm_tiled
 from sfs_jax.models.layers import ConvBNReLU, Dtype, resize
 
 FILTERS = ("dynamic", "static", "conv")
@@ -106,12 +107,7 @@ def pudf_pool(z: jax.Array, pool: int, upsample: str = "bilinear") -> jax.Array:
     """
     if upsample not in UPSAMPLES:
         raise ValueError(f"DCRM upsample must be one of {UPSAMPLES}, got '{upsample}'")
-    h, w = z.shape[1], z.shape[2]
-    ph, pw = -(-h // pool), -(-w // pool)
-    # flax pads reduce_window with the max's identity (-inf), not zero.
-    pooled = nn.max_pool(z, window_shape=(pool, pool), strides=(pool, pool),
-                         padding=((0, ph * pool - h), (0, pw * pool - w)))
-    return resize(pooled, (h, w), upsample)
+    return resize(dcrm_tiled.pool_grid(z, pool), (z.shape[1], z.shape[2]), upsample)
 
 
 def dynamic_filter(w: jax.Array, p: jax.Array) -> jax.Array:
@@ -126,23 +122,29 @@ def asn(t: jax.Array) -> jax.Array:
 
 
 class FilterHead(nn.Module):
-    """The generator's last layer (1×1 conv with bias to C·C, zero-initialised) applied to ``P``.
+    """The generator's last layer (1×1 conv with bias to C·C, zero-initialised) applied to PUDF's
+    ``P = upsample(pooled)``: ``T = (h·kernel + bias)·P`` per pixel.
 
-    Parameters are exactly an ``nn.Conv``'s (``kernel`` 1×1×K×C², ``bias`` C²), but the bias is
-    applied as its own C×C matrix, ``T = W_conv·P + B·P``: adding it to the conv's output first
-    made XLA materialise the C² filter tensor twice (on CPU, the DCRM forward at 640×1280 with
-    C = 11 needed 793 MB of temporaries that way, 505 MB this way).
+    Parameters are exactly an ``nn.Conv``'s (``kernel`` 1×1×K×C², ``bias`` C²). With static
+    shapes the product is taken on the pooled grid (:mod:`~sfs_jax.models.dcrm_factored`: the
+    C² filter tensor is never formed, and the training step's backward is ~2.7× cheaper). A
+    symbolic (export-time polymorphic) shape, or a converter's trace (``dcrm_tiled.untiled``),
+    forms it, with the bias applied as its own C×C matrix (adding it to the conv's output first
+    made XLA materialise the filter tensor twice).
     """
 
     num_classes: int
     dtype: Dtype = jnp.float32
 
     @nn.compact
-    def __call__(self, h: jax.Array, p: jax.Array) -> jax.Array:
+    def __call__(self, h: jax.Array, pooled: jax.Array, upsample: str) -> jax.Array:
         c = self.num_classes
         kernel = self.param("kernel", nn.initializers.zeros, (1, 1, h.shape[-1], c * c),
                             jnp.float32)
         bias = self.param("bias", nn.initializers.zeros, (c * c,), jnp.float32)
+        if all(isinstance(d, int) for d in h.shape) and not dcrm_tiled.plain_form():
+            return dcrm_factored.factored_filter(h, kernel[0, 0], bias, pooled, upsample)
+        p = resize(pooled, h.shape[1:3], upsample)
         w = jnp.einsum("...k,kn->...n", h, kernel[0, 0].astype(self.dtype))
         return dynamic_filter(w, p) + jnp.einsum("ij,...j->...i",
                                                  bias.reshape(c, c).astype(self.dtype), p)
@@ -171,7 +173,7 @@ class DCRM(nn.Module):
             raise ValueError(f"DCRM expects {c} classes in the last axis, got shape {z.shape}")
         DCRMConfig(self.filter, self.asn, self.pool, self.upsample, tuple(self.hidden),
                    self.conv_kernel)  # checks
-        if self.filter != "conv" and dcrm_tiled.use_tiles(z.shape, self.tile, self.dtype):
+        if self.filter != "conv" and dcrm_tiled.use_tiles(z.shape, self.tile, self.dtype, train):
             return dcrm_tiled.tiled_dcrm(self, z, train, self.tile)
         x = z.astype(self.dtype)
         if self.filter == "conv":  # no pooling: a learned k×k convolution on the scores
@@ -179,12 +181,12 @@ class DCRM(nn.Module):
             t = nn.Conv(c, (k, k), padding="SAME", kernel_init=nn.initializers.zeros,
                         dtype=self.dtype, name="conv_filter")(x)
         elif self.filter == "dynamic":
-            p = pudf_pool(x, int(self.pool), self.upsample)
+            pooled = dcrm_tiled.pool_grid(x, int(self.pool))
             h = x
             for i, width in enumerate(self.hidden):
                 h = ConvBNReLU(int(width), 3, axis_name=self.axis_name, dtype=self.dtype,
                                name=f"gen_{i}")(h, train)
-            t = FilterHead(c, dtype=self.dtype, name="gen_out")(h, p)
+            t = FilterHead(c, dtype=self.dtype, name="gen_out")(h, pooled, self.upsample)
         else:
             p = pudf_pool(x, int(self.pool), self.upsample)
             m = self.param("static_filter", nn.initializers.zeros, (c, c), jnp.float32)

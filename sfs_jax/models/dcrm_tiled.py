@@ -45,9 +45,14 @@ from sfs_jax.models.layers import Dtype, conv2d
 #: Bytes of the per-band filter tensor (B × tile × W × C²) aimed at when choosing ``tile``:
 #: small enough to stay in the core's caches together with the band's other intermediates.
 TILE_BYTES = 2 << 20
-#: Below this size of the whole filter tensor DCRM runs untiled (``tile=None``): there it fits
-#: in the caches anyway, and in training the tiled form's extra statistics pass costs more.
+#: Sizes below which DCRM runs untiled (``tile=None``), in bytes of the C² filter tensor the
+#: materialised form would have (B × H × W × C²). In eval, bands are faster from about this size
+#: (1.2× at 8×128×192) and keep 640×1280 in a few MB. In training the untiled form never forms
+#: the filter (:mod:`~sfs_jax.models.dcrm_factored`) and skips the bands' statistics pass and
+#: recomputation: 2.2× faster at 8×128×192 (``docs/BENCHMARKS.md``); only memory (the
+#: generator's full-size features and their gradients) sends large training crops to bands.
 UNTILED_BYTES = 16 << 20
+TRAIN_UNTILED_BYTES = 1 << 30
 BN_MOMENTUM, BN_EPSILON = 0.9, 1e-5
 
 
@@ -56,10 +61,12 @@ _untiled = [False]
 
 @contextlib.contextmanager
 def untiled() -> Iterator[None]:
-    """Trace DCRM untiled inside the block (converters that cannot lower the band loop, e.g.
-    jax2onnx 0.12 meets ``custom_jvp_call`` inside ``scan``). JAX's tracing caches are keyed on
+    """Trace DCRM in its plain form inside the block: no bands, and the filter tensor formed
+    rather than the pooled-grid product of :mod:`~sfs_jax.models.dcrm_factored` (for converters:
+    jax2onnx 0.12 meets ``custom_jvp_call`` inside ``scan``, and writes an ONNX Einsum that
+    onnxruntime 1.x rejects for the pooled-grid product). JAX's tracing caches are keyed on
     the function, not on this switch, so they are cleared on entry and exit: a function traced
-    tiled before (``jax.export`` of the same model) is traced again."""
+    otherwise before (``jax.export`` of the same model) is traced again."""
     previous, _untiled[0] = _untiled[0], True
     jax.clear_caches()
     try:
@@ -69,17 +76,25 @@ def untiled() -> Iterator[None]:
         jax.clear_caches()
 
 
-def use_tiles(shape: Sequence[int], tile: int | None, dtype: Dtype = jnp.float32) -> bool:
+def plain_form() -> bool:
+    """Whether DCRM is being traced inside :func:`untiled` (for a converter)."""
+    return _untiled[0]
+
+
+def use_tiles(shape: Sequence[int], tile: int | None, dtype: Dtype = jnp.float32,
+              train: bool = False) -> bool:
     """Whether DCRM on scores of ``shape`` runs tiled: always for an explicit ``tile > 0``,
     never for ``tile == 0``, and for ``None`` where the whole filter tensor would pass
-    :data:`UNTILED_BYTES`. Never inside :func:`untiled`, nor for a symbolic (export-time
-    polymorphic) shape, whose size cannot be compared."""
+    :data:`UNTILED_BYTES` (:data:`TRAIN_UNTILED_BYTES` in training). Never inside
+    :func:`untiled`, nor for a symbolic (export-time polymorphic) shape, whose size cannot be
+    compared."""
     if _untiled[0] or not all(isinstance(d, int) for d in shape):
         return False
     if tile is not None:
         return tile > 0
     b, h, w, c = shape
-    return b * h * w * c * c * jnp.dtype(dtype).itemsize > UNTILED_BYTES
+    limit = TRAIN_UNTILED_BYTES if train else UNTILED_BYTES
+    return b * h * w * c * c * jnp.dtype(dtype).itemsize > limit
 
 
 def choose_tile(b: int, h: int, w: int, c: int, itemsize: int = 4,
@@ -92,13 +107,25 @@ def choose_tile(b: int, h: int, w: int, c: int, itemsize: int = 4,
     return -(-h // bands)
 
 
-def interpolation_matrix(n_out: int, n_in: int, method: str) -> np.ndarray:
+def pool_grid(z: jax.Array, pool: int) -> jax.Array:
+    """PUDF's max-pool of NHWC ``z``, window = stride = ``pool``, onto a ``ceil(H/pool) ×
+    ceil(W/pool)`` grid: bottom/right windows that overhang the image are padded with -inf
+    (flax's padding for a max), so they take the max of their real pixels only."""
+    h, w = z.shape[1], z.shape[2]
+    ph, pw = -(-h // pool), -(-w // pool)
+    return nn.max_pool(z, window_shape=(pool, pool), strides=(pool, pool),
+                       padding=((0, ph * pool - h), (0, pw * pool - w)))
+
+
+def interpolation_matrix(n_out: int, n_in: int, method: str,
+                         dtype: Dtype = np.float32) -> np.ndarray:
     """``A`` (n_out × n_in) with ``resize(x)[i] = Σ_k A[i, k] · x[k]`` along one axis, exactly
-    the weights of ``jax.image.resize(..., method, antialias=False)`` (half-pixel centres)."""
+    the weights of ``jax.image.resize(..., method, antialias=False)`` (half-pixel centres),
+    computed in ``dtype`` (float64 where the model computes in it)."""
     if n_out == n_in:
-        return np.eye(n_in, dtype=np.float32)
+        return np.eye(n_in, dtype=dtype)
     with jax.ensure_compile_time_eval():
-        eye = jnp.eye(n_in, dtype=jnp.float32)
+        eye = jnp.eye(n_in, dtype=dtype)
         a = jax.image.resize(eye, (n_out, n_in), method=method, antialias=False)
     return np.asarray(a)
 
@@ -228,9 +255,8 @@ class _Bands:
         self.x = x = z.astype(dtype)
         # PUDF: max-pool (partial windows see only real pixels), columns interpolated once on the
         # small pooled grid, rows per band from the few pooled rows the band's weights touch.
-        ph, pw = -(-h // pool), -(-w // pool)
-        pooled = nn.max_pool(x, window_shape=(pool, pool), strides=(pool, pool),
-                             padding=((0, ph * pool - h), (0, pw * pool - w)))
+        pooled = pool_grid(x, pool)
+        ph, pw = pooled.shape[1], pooled.shape[2]
         aw = jnp.asarray(interpolation_matrix(w, pw, upsample), dtype)
         self.pooled_cols = jnp.einsum("sw,bhwc->bhsc", aw, pooled)  # B × ph × W × C
         starts, weights = _bands(interpolation_matrix(h, ph, upsample), band_start, tile)
