@@ -39,7 +39,7 @@ def test_cli_times_every_part(capsys):
     assert bench_dcrm.main(["--height", "16", "--width", "24", "--hidden", "4", "--pool", "4",
                             "--runs", "1"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["height"] == 16 and len(out["ms"]) == 9
+    assert out["height"] == 16 and len(out["ms"]) == 10
     assert all(v > 0 for v in out["ms"].values())
 
 

@@ -3,8 +3,9 @@
 At the paper's placement DCRM runs on full-resolution scores, and its cost there decides whether
 the ≤ 3 % overhead target is reachable at all. This times each part of the module on random
 scores (the generator's 3×3 conv, PUDF's pool + upsample, the 1×1 conv to C² channels and the
-per-pixel mat-vec, the whole module) and two ways of applying the filter without materialising
-the C² tensor ``W`` (block-wise for nearest upsampling; an outer product), so the conclusion in
+per-pixel mat-vec, the pooled-grid product the module uses instead, the whole module) and two
+other ways of applying the filter without materialising the C² tensor ``W`` (block-wise for
+nearest upsampling; an outer product), so the conclusion in
 ``docs/BENCHMARKS.md`` can be re-checked on any machine. ``--train-tiles auto 0 2 …`` also
 times the module's training step (forward and backward, batch statistics) at each band height
 of :mod:`sfs_jax.models.dcrm_tiled` (``auto``: the size rule's choice, ``0``: untiled), in
@@ -24,7 +25,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from sfs_jax.models import dcrm, dcrm_tiled
+from sfs_jax.models import dcrm, dcrm_factored, dcrm_tiled
 from sfs_jax.timing import time_fn, time_interleaved
 
 
@@ -76,9 +77,12 @@ def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
         f"generator 3x3 conv {c}->{k}": (_conv3x3, (z, conv)),
         f"1x1 conv {k}->{c * c}, W materialised": (
             lambda h, a: jnp.einsum("...k,kn->...n", h, a), (h, kernel)),
-        "1x1 conv + per-pixel mat-vec (DCRM's way)": (
+        "1x1 conv + mat-vec, W formed (converters' way)": (
             lambda h, p, a: dcrm.dynamic_filter(jnp.einsum("...k,kn->...n", h, a), p),
             (h, p, kernel)),
+        "pooled-grid product, no W (DCRM's way)": (
+            lambda h, q, a, bias: dcrm_factored.factored_filter(h, a, bias, q, "bilinear"),
+            (h, dcrm_tiled.pool_grid(z, pool), kernel, jnp.zeros((c * c,)))),
         "whole DCRM module (eval)": (lambda v, z: module.apply(v, z), (variables, z)),
         "alternative: outer product h x P, matmul": (outer_product, (h, p, kernel)),
     }

@@ -147,7 +147,8 @@ def benchmark_dcrm_train(config: ml_collections.ConfigDict, args: argparse.Names
              len(data_lib.class_table(config.data)))
     return {"what": "dcrm-train", "model": config.model.name, "batch": bs,
             "height": shape[1], "width": shape[2],
-            "dcrm_tiled": dcrm_tiled.use_tiles(shape, None, train=True),
+            "dcrm_tiled": dcrm_tiled.use_tiles(shape, None, run_lib.compute_dtype(config.train),
+                                               train=True),
             "dcrm_ms_per_step": 1e3 * seconds["dcrm"],
             "vanilla_ms_per_step": 1e3 * seconds["vanilla"],
             "dcrm_to_vanilla": seconds["dcrm"] / seconds["vanilla"],

@@ -71,4 +71,4 @@ def factored_filter(h: jax.Array, kernel: jax.Array, bias: jax.Array, pooled: ja
         weighted = weighted.reshape(b, end - start, width, taps * (k + 1))
         neighbours = q[:, :, first:first + taps].reshape(b, width, taps * (k + 1), c)
         out.append(jnp.einsum("brxn,bxni->brxi", weighted, neighbours))
-    return jnp.concatenate(out, axis=1) if len(out) > 1 else out[0]
+    return jnp.concatenate(out, axis=1)
