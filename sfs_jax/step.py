@@ -71,10 +71,15 @@ def create_train_state(rng: jax.Array, model: nn.Module, tx: optax.GradientTrans
         init_fn = lambda p, d: jax.tree_util.tree_map(lambda a: a[0], mapped(p, d))
     else:
         init_fn = init
-    variables = jax.jit(init_fn)(params_rng, dropout_rng)
-    params = variables["params"]
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                      batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params))
+    def state_fn(params_rng, dropout_rng):
+        variables = init_fn(params_rng, dropout_rng)
+        params = variables["params"]
+        return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                          batch_stats=variables.get("batch_stats", {}), opt_state=tx.init(params))
+
+    # One program for the variables and the optimiser state: run eagerly, ``tx.init`` compiles a
+    # small program per parameter shape (dozens per network, each a fresh compile per process).
+    return jax.jit(state_fn)(params_rng, dropout_rng)
 
 
 def _loss_and_grads(params: PyTree, batch_stats: PyTree, images: jax.Array, labels: jax.Array,

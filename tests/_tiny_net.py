@@ -33,8 +33,24 @@ class TinyNet(StandInNet):
         return nn.Conv(self.num_classes, (1, 1), dtype=self.dtype)(nn.relu(x)), ()
 
 
+class TinyBNNet(StandInNet):
+    """A strided conv, BatchNorm and an auxiliary head: what the trainer must carry for a real
+    network (BatchNorm statistics, auxiliary losses) at a fraction of BiSeNet's compile time."""
+
+    @nn.compact
+    def __call__(self, x, train):
+        x = nn.Conv(8, (3, 3), strides=2, use_bias=False, dtype=self.dtype)(x)
+        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, axis_name=self.axis_name,
+                         dtype=self.dtype)(x)
+        x = nn.relu(x)
+        logits = nn.Conv(self.num_classes, (1, 1), dtype=self.dtype)(x)
+        return logits, (nn.Conv(self.num_classes, (1, 1), dtype=self.dtype, name="aux")(x),)
+
+
 if "tiny_rel" not in models.MODELS:
     models.register("tiny_rel")(TinyNet)
+if "tiny_bn" not in models.MODELS:
+    models.register("tiny_bn")(TinyBNNet)
 
 TINY = {
     "model.name": "tiny_rel", "model.dcrm.enabled": False,

@@ -11,6 +11,7 @@ import ml_collections
 import numpy as np
 import optax
 import pytest
+from _xla import with_xla_flag
 
 from sfs_jax.checkpoint import Checkpointer, CheckpointError
 from sfs_jax.config import base_config
@@ -179,7 +180,7 @@ print("OK")
 def test_restore_onto_a_different_sharding(tmp_path):
     # Saved sharded over 2 (host) devices, restored onto one device and onto a replicated layout.
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=2")
+               XLA_FLAGS=with_xla_flag("--xla_force_host_platform_device_count=2"))
     out = subprocess.run([sys.executable, "-c", _RESHARD_SCRIPT, str(tmp_path / "ck")], env=env,
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "OK" in out.stdout, out.stderr[-3000:]

@@ -49,12 +49,14 @@ def test_factored_filter_equals_materialised_values_and_gradients(shape, grid, m
     pooled = jax.random.normal(keys[3], (b, *grid, c))
     ct = jax.random.normal(keys[4], shape)
     args = (h, kernel, bias, pooled)
-    want = _materialised(*args, method)
-    got = dcrm_factored.factored_filter(*args, method)
+    # compiled, not op by op (eagerly every group's every op is its own small compile)
+    want = jax.jit(_materialised, static_argnums=4)(*args, method)
+    got = jax.jit(dcrm_factored.factored_filter, static_argnums=4)(*args, method)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
 
     def grads(fn):
-        return jax.grad(lambda *a: jnp.vdot(fn(*a, method), ct), argnums=(0, 1, 2, 3))(*args)
+        return jax.jit(jax.grad(lambda *a: jnp.vdot(fn(*a, method), ct),
+                                argnums=(0, 1, 2, 3)))(*args)
 
     for g_got, g_want in zip(grads(dcrm_factored.factored_filter), grads(_materialised),
                              strict=True):

@@ -51,24 +51,25 @@ def test_tiled_equals_reference_values_stats_and_gradients(shape, tile, kw, trai
     kw = {"pool": 5, **kw}
     ref, tiled = _pair(shape[-1], tile, **kw)
     z = 3.0 * jax.random.normal(jax.random.key(0), shape)
-    v_ref = ref.init(jax.random.key(1), z)
-    v_tiled = tiled.init(jax.random.key(1), z)
+    # Compiled, not op by op: eagerly, every band's every op is a separate small compile.
+    v_ref = jax.jit(ref.init)(jax.random.key(1), z)
+    v_tiled = jax.jit(tiled.init)(jax.random.key(1), z)
     # Same variables, same names, same initial values: checkpoints are interchangeable.
     assert jax.tree.structure(v_ref) == jax.tree.structure(v_tiled)
     for a, b in zip(jax.tree.leaves(v_ref), jax.tree.leaves(v_tiled), strict=True):
         np.testing.assert_array_equal(a, b)
     v = _perturbed(v_ref)
 
-    out_ref, upd_ref = _apply(ref, v, z, train)
-    out_tiled, upd_tiled = _apply(tiled, v, z, train)
+    out_ref, upd_ref = jax.jit(lambda v, z: _apply(ref, v, z, train))(v, z)
+    out_tiled, upd_tiled = jax.jit(lambda v, z: _apply(tiled, v, z, train))(v, z)
     np.testing.assert_allclose(out_tiled, out_ref, rtol=1e-5, atol=1e-5)
     for a, b in zip(jax.tree.leaves(upd_tiled), jax.tree.leaves(upd_ref), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
     ct = jax.random.normal(jax.random.key(5), shape)
     loss = lambda m: lambda v, z: jnp.vdot(_apply(m, v, z, train)[0], ct)
-    g_ref = jax.grad(loss(ref), argnums=(0, 1))(v, z)
-    g_tiled = jax.grad(loss(tiled), argnums=(0, 1))(v, z)
+    g_ref = jax.jit(jax.grad(loss(ref), argnums=(0, 1)))(v, z)
+    g_tiled = jax.jit(jax.grad(loss(tiled), argnums=(0, 1)))(v, z)
     for a, b in zip(jax.tree.leaves(g_tiled), jax.tree.leaves(g_ref), strict=True):
         scale = float(jnp.max(jnp.abs(b))) or 1.0
         np.testing.assert_allclose(a / scale, b / scale, rtol=0, atol=1e-5)

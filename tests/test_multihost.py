@@ -20,6 +20,7 @@ import jax
 import numpy as np
 import parallel_worker as w
 import pytest
+from _xla import with_xla_flag
 
 from sfs_jax import parallel
 
@@ -40,7 +41,7 @@ def _launch(tmp_path: Path) -> list[Path]:
     for i in range(2):
         out = tmp_path / f"process{i}.json"
         env = dict(os.environ, JAX_PLATFORMS="cpu",
-                   XLA_FLAGS="--xla_force_host_platform_device_count=2",
+                   XLA_FLAGS=with_xla_flag("--xla_force_host_platform_device_count=2"),
                    SFS_COORDINATOR=f"127.0.0.1:{port}", SFS_NUM_PROCESSES="2",
                    SFS_PROCESS_ID=str(i))
         cmd = [sys.executable, str(WORKER), "multihost", str(out), "--steps", str(STEPS),

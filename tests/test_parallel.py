@@ -18,6 +18,7 @@ import ml_collections
 import numpy as np
 import parallel_worker as w
 import pytest
+from _xla import with_xla_flag
 
 from sfs_jax import parallel
 from sfs_jax.checkpoint import Checkpointer
@@ -46,7 +47,7 @@ class Job:
     def __init__(self, tmp: Path, args: tuple[str, ...], devices: int = 8) -> None:
         self.tmp, self.out = tmp, tmp / "result.json"
         env = dict(os.environ, JAX_PLATFORMS="cpu",
-                   XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+                   XLA_FLAGS=with_xla_flag(f"--xla_force_host_platform_device_count={devices}"))
         args = tuple(a.format(tmp=tmp) for a in args)
         self.log = open(tmp / "log.txt", "w")  # noqa: SIM115 - closed in result()
         self.proc = subprocess.Popen([sys.executable, str(WORKER), args[0], str(self.out),

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from _xla import with_xla_flag
 
 WORKER = Path(__file__).with_name("ohem_worker.py")
 TOL = 1e-6  # float64 model; the losses themselves are float32
@@ -23,7 +24,7 @@ def result(tmp_path_factory) -> dict:
     tmp = tmp_path_factory.mktemp("ohem")
     out = tmp / "result.json"
     env = dict(os.environ, JAX_PLATFORMS="cpu",
-               XLA_FLAGS="--xla_force_host_platform_device_count=8")
+               XLA_FLAGS=with_xla_flag("--xla_force_host_platform_device_count=8"))
     proc = subprocess.run([sys.executable, str(WORKER), str(out)], env=env, capture_output=True,
                           text=True, timeout=900)
     assert proc.returncode == 0, (proc.stdout + proc.stderr)[-4000:]

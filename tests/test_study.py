@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _tiny_net import TinyBNNet  # noqa: F401  (registers tiny_bn)
 
 from sfs_jax import config as config_lib
 from sfs_jax import data, models, run
@@ -109,7 +110,7 @@ def test_conv_filter_config_and_model():
                 "model.width": 16})
     m = models.create_from_config(c.model, 11)
     x = jnp.zeros((1, *SIZE, 3), jnp.uint8)
-    v = m.init(jax.random.key(0), x)
+    v = jax.eval_shape(m.init, jax.random.key(0), x)  # shapes only: no compile
     assert v["params"]["dcrm"]["conv_filter"]["kernel"].shape == (3, 3, 11, 11)
 
 
@@ -127,7 +128,9 @@ ROWS = {
 def test_rows_share_initial_backbone_and_data_order_for_a_seed():
     leaves, batches = {}, {}
     for name, row in ROWS.items():
-        c = _cfg(seed=3, **{"model.width": 16, "model.dcrm.hidden": (4,), **row})
+        # A net with BatchNorm and an auxiliary head standing in for BiSeNet: what pairs the
+        # rows is the wrapper's naming of the net's parameters, whatever the net.
+        c = _cfg(seed=3, **{"model.name": "tiny_bn", "model.dcrm.hidden": (4,), **row})
         r = run.build_run(c)
         params = jax.device_get(r.state.params)
         leaves[name] = {jax.tree_util.keystr(k): np.asarray(v) for k, v in
@@ -139,7 +142,7 @@ def test_rows_share_initial_backbone_and_data_order_for_a_seed():
         for key, value in ref.items():
             np.testing.assert_array_equal(leaves[name][key], value, err_msg=f"{name} {key}")
         np.testing.assert_array_equal(batches[name]["image"], batches["vanilla"]["image"])
-    other = run.build_run(_cfg(seed=4, **{"model.width": 16, "model.dcrm.enabled": False}))
+    other = run.build_run(_cfg(seed=4, **{"model.name": "tiny_bn", "model.dcrm.enabled": False}))
     some = sorted(ref)[0]
     other_leaf = jax.device_get(other.state.params)
     other_leaves = {jax.tree_util.keystr(k): np.asarray(v) for k, v in
@@ -196,9 +199,10 @@ def test_curb_confusion_share_from_the_confusion_matrix():
 # ----------------------------------------------------------------------------- the probe
 
 
-PROBE_BASE = {"model.width": 16, "data.synthetic_count": 2, "train.steps": 1, "train.warmup": 0,
-              "train.log_every": 1, "train.eval_every": 1, "train.checkpoint_every": 1,
-              "train.progress": False, "eval.num_images": 1, "eval.num_vis": 0}
+PROBE_BASE = {"model.name": "tiny_bn", "data.synthetic_count": 2, "train.steps": 1,
+              "train.warmup": 0, "train.log_every": 1, "train.eval_every": 1,
+              "train.checkpoint_every": 1, "train.progress": False, "eval.num_images": 1,
+              "eval.num_vis": 0}
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import _tiny_net  # noqa: F401  (registers tiny_bn)
 import jax
 import numpy as np
 import pytest
@@ -30,8 +31,18 @@ TINY = {
 }
 
 
+#: The trainer's mechanics (resume, NaN guard, seeds) on a net with BatchNorm, an auxiliary head
+#: and DCRM that compiles in a second; BiSeNet itself trains in the overfit and CLI tests.
+MECHANICS = {"model.name": "tiny_bn", "data.synthetic_size": (32, 48), "data.crop": (32, 48),
+             "model.dcrm.pool": 8}
+
+
 def tiny_config(**overrides) -> config_lib.ml_collections.ConfigDict:
     return config_lib.apply_overrides(config_lib.base_config(), {**TINY, **overrides})
+
+
+def mechanics_config(**overrides) -> config_lib.ml_collections.ConfigDict:
+    return tiny_config(**{**MECHANICS, **overrides})
 
 
 def final_params(workdir: Path, config) -> dict:
@@ -56,7 +67,7 @@ def leaf_errors(a, b) -> list[float]:
 
 
 def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
-    config = tiny_config()
+    config = mechanics_config()
     straight = tmp_path / "straight"
     train.run(config, straight)
 
@@ -95,7 +106,7 @@ def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
 
 
 def test_nan_guard_keeps_last_good_checkpoint(tmp_path, monkeypatch):
-    config = tiny_config()
+    config = mechanics_config()
     real = parallel.create_engine
 
     def poisoned_engine(*args, **kwargs):
@@ -119,34 +130,31 @@ def test_nan_guard_keeps_last_good_checkpoint(tmp_path, monkeypatch):
 
 
 def test_resume_refuses_a_different_model(tmp_path):
-    train.run(tiny_config(**{"train.steps": 2}), tmp_path)
+    train.run(mechanics_config(**{"train.steps": 2}), tmp_path)
     with pytest.raises(ValueError, match="model.name"):
-        train.run(tiny_config(**{"train.steps": 2, "model.name": "swiftnet"}), tmp_path)
+        train.run(mechanics_config(**{"train.steps": 2, "model.name": "swiftnet"}), tmp_path)
 
 
 def test_vmapped_seeds_equal_separate_runs(tmp_path):
-    # Batch 8 at 64x96: with batch 2, BiSeNet's global-context BatchNorm normalises 2 values and
-    # amplifies float reassociation in the batched kernels into ~3 % gradient differences; here the
-    # first step's gradient norms agree to 4e-7. Cross-entropy keeps OHEM's threshold out of it.
+    # Cross-entropy keeps OHEM's threshold out of it; BatchNorm normalises 2x16x24 pixels, so
+    # float reassociation in the batched kernels stays at rounding level.
     common = {"train.steps": 3, "train.eval_every": 3, "train.checkpoint_every": 3,
-              "train.loss": "ce", "data.batch_size": 8, "data.synthetic_size": (64, 96),
-              "data.crop": (64, 96)}
-    config = tiny_config(**common, **{"train.num_seeds": 2, "seed": 5})
+              "train.loss": "ce"}
+    config = mechanics_config(**common, **{"train.num_seeds": 2, "seed": 5})
     summary = train.run(config, tmp_path / "together")
     assert summary["seeds"] == [5, 6]
     for seed in (5, 6):
-        single = tiny_config(**common, seed=seed)
+        single = mechanics_config(**common, seed=seed)
         train.run(single, tmp_path / f"alone{seed}")
         together = tmp_path / "together" / f"seed={seed}"
         # an ordinary run folder: its own config with its seed, resumable on its own
         saved = json.loads((together / "config.json").read_text())
         assert saved["seed"] == seed and saved["train"]["num_seeds"] == 1
-        # the same run up to float reassociation in the batched (vmapped) kernels: the typical
-        # leaf agrees to ~1e-5 (median seen 2.1e-5); the worst seen differed by 2.4e-3 (not traced)
+        # the same run up to float reassociation in the batched (vmapped) kernels
         errors = leaf_errors(final_params(together, single),
                              final_params(tmp_path / f"alone{seed}", single))
-        assert np.median(errors) < 1e-4, np.median(errors)
-        assert max(errors) < 1e-2, max(errors)
+        assert np.median(errors) < 1e-5, np.median(errors)
+        assert max(errors) < 1e-4, max(errors)
     seeds_apart = leaf_errors(final_params(tmp_path / "together" / "seed=5", config),
                               final_params(tmp_path / "together" / "seed=6", config))
     assert max(seeds_apart) > 5e-2  # other seeds: other kernels (BatchNorm leaves start equal)
