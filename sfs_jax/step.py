@@ -71,6 +71,7 @@ def create_train_state(rng: jax.Array, model: nn.Module, tx: optax.GradientTrans
         init_fn = lambda p, d: jax.tree_util.tree_map(lambda a: a[0], mapped(p, d))
     else:
         init_fn = init
+
     def state_fn(params_rng, dropout_rng):
         variables = init_fn(params_rng, dropout_rng)
         params = variables["params"]

@@ -117,7 +117,6 @@ def train_variant(variant: str, seed: int, train: tuple[np.ndarray, np.ndarray],
     return result
 
 
-
 def _percent(value: float | None) -> str:
     """A score as a percentage; ``n/a`` for a class absent from both labels and predictions."""
     return "n/a" if value is None else f"{100 * value:.2f}"
