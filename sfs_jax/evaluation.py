@@ -97,13 +97,18 @@ def write_result(path: str | Path, summary: Mapping[str, Any]) -> Path:
     return files.write_text_atomic(path, text)
 
 
+def percent(value: float | None, spec: str = ".2f") -> str:
+    """A score in [0, 1] as a percentage; ``n/a`` for ``None`` (a class absent from both the
+    labels and the predictions has no IoU)."""
+    return "n/a" if value is None else f"{100 * value:{spec}}"
+
+
 def format_table(summary: Mapping[str, Any]) -> str:
     """The per-class IoU table of a summary, in class-table order, for a terminal."""
     iou = summary.get("iou", {})
     width = max([len(n) for n in iou] + [5])
     lines = [f"{'class':<{width}}  IoU (%)"]
     for name, value in iou.items():
-        lines.append(f"{name:<{width}}  {'n/a' if value is None else f'{100 * value:7.2f}'}")
-    miou = summary.get("miou")
-    lines.append(f"{'mIoU':<{width}}  {'n/a' if miou is None else f'{100 * miou:7.2f}'}")
+        lines.append(f"{name:<{width}}  {percent(value, '7.2f')}")
+    lines.append(f"{'mIoU':<{width}}  {percent(summary.get('miou'), '7.2f')}")
     return "\n".join(lines)

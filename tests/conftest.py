@@ -1,15 +1,13 @@
 """Shared test settings: one CPU device per process (multi-device tests start their own process)."""
 
 import os
-import sys
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _xla import SUITE_FLAGS  # noqa: E402
+from _xla import SUITE_FLAGS, with_xla_flag  # noqa: E402  (pytest puts tests/ on sys.path)
 
 if SUITE_FLAGS not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {SUITE_FLAGS}".strip()
+    os.environ["XLA_FLAGS"] = with_xla_flag(SUITE_FLAGS)
 # Many tests compile the same networks (in this process and in subprocesses): JAX's persistent
 # compilation cache turns the repeats into cache hits. Inherited by the subprocesses via the env.
 _CACHE = Path(__file__).resolve().parents[1] / ".pytest_cache" / "jax-compilation-cache"

@@ -3,11 +3,11 @@ seed pairing across Table 2's rows, the paired t-interval, the probe, and the tw
 
 import math
 
+import _tiny_net  # noqa: F401  (registers tiny_bn)
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from _tiny_net import TinyBNNet  # noqa: F401  (registers tiny_bn)
 
 from sfs_jax import config as config_lib
 from sfs_jax import data, models, run

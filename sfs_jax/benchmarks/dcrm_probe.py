@@ -33,7 +33,7 @@ import optax
 
 from sfs_jax import config as config_lib
 from sfs_jax import data as data_lib
-from sfs_jax import files, losses, metrics, optim, run
+from sfs_jax import evaluation, files, losses, metrics, optim, run
 from sfs_jax.models.dcrm import DCRM
 
 VARIANTS = {
@@ -117,11 +117,6 @@ def train_variant(variant: str, seed: int, train: tuple[np.ndarray, np.ndarray],
     return result
 
 
-def _percent(value: float | None) -> str:
-    """A score as a percentage; ``n/a`` for a class absent from both labels and predictions."""
-    return "n/a" if value is None else f"{100 * value:.2f}"
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--workdir", required=True, help="a trained vanilla run")
@@ -159,9 +154,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                                        args.batch, crop)
                 files.write_text_atomic(path, json.dumps(result, indent=1))
             runs.append({"variant": variant, "seed": seed, **result})
-            print(f"{variant} seed {seed}: mIoU {_percent(result['miou'])} "
-                  f"trav curb {_percent(result['iou'].get('Traversable curb'))} "
-                  f"non-trav curb {_percent(result['iou'].get('Non-traversable curb'))} "
+            print(f"{variant} seed {seed}: mIoU {evaluation.percent(result['miou'])} "
+                  f"trav curb {evaluation.percent(result['iou'].get('Traversable curb'))} "
+                  f"non-trav curb {evaluation.percent(result['iou'].get('Non-traversable curb'))} "
                   f"({result.get('wall_s', 0):.0f} s)", flush=True)
     print(json.dumps({"workdir": args.workdir, "cache_s": cache_s, "before": before,
                       "steps": args.steps, "batch": args.batch, "lr": args.lr,
