@@ -39,13 +39,19 @@ def overlay(image: np.ndarray, label: np.ndarray, colors: np.ndarray, alpha: flo
 
 
 def save_figure(fig: plt.Figure, out_path: str | Path, dpi: int, layout: bool = True) -> Path:
-    """Write ``fig`` (creating the folder) and free it: figures are never left open."""
+    """Write ``fig`` (creating the folder) through a temporary file and a rename, and free it:
+    a crash mid-write never leaves a half-written picture, and figures are never left open."""
     if layout:
         fig.tight_layout()
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=dpi)
-    plt.close(fig)
+    tmp = out_path.with_name(f".{out_path.stem}.tmp{out_path.suffix}")
+    try:
+        fig.savefig(tmp, dpi=dpi)
+        tmp.replace(out_path)
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
     return out_path
 
 

@@ -117,10 +117,9 @@ def measure(size: tuple[int, int], scenes: int, patches: Sequence[int],
 
 
 def plot(result: dict[str, Any], path: str | Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from sfs_jax import viz  # chooses the Agg backend
 
     rows = result["rows"]
     patches = sorted({r["patch"] for r in rows})
@@ -140,10 +139,7 @@ def plot(result: dict[str, Any], path: str | Path) -> None:
     ax.set_title(f"traversable vs non-traversable curb, {result['height']}×{result['width']}")
     ax.set_ylim(40, 101)
     ax.legend(fontsize=7)
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    viz.save_figure(fig, path, dpi=110)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -75,10 +75,9 @@ def size_stats(size: tuple[int, int], scenes: int, seed: int = 0,
 
 
 def plot(results: Sequence[tuple[dict[str, Any], dict[str, np.ndarray]]], path: str | Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from sfs_jax import viz  # chooses the Agg backend
 
     fig, axes = plt.subplots(1, len(CLASSES), figsize=(4 * len(CLASSES), 3.2), squeeze=False)
     for ax, name in zip(axes[0], CLASSES, strict=True):
@@ -91,10 +90,7 @@ def plot(results: Sequence[tuple[dict[str, Any], dict[str, np.ndarray]]], path: 
         ax.set_xlabel("vertical thickness (px)")
         ax.legend(fontsize=7)
     axes[0][0].set_ylabel("share of runs")
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    viz.save_figure(fig, path, dpi=110)
 
 
 def _size(text: str) -> tuple[int, int]:

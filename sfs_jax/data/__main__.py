@@ -27,13 +27,11 @@ def _ints(text: str) -> tuple[int, ...]:
 def preview(out: str | Path, num: int = 6, size: Sequence[int] = (192, 256), seed: int = 0,
             split: str = "train", cols: int = 2) -> Path:
     """Save a grid of synthetic scenes, each beside its colour-coded label, with a legend."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
     from matplotlib.patches import Patch
 
+    from sfs_jax import viz  # chooses the Agg backend
     from sfs_jax.classes import SFS_CLASSES
     from sfs_jax.data.synthetic import render_scene
 
@@ -55,11 +53,7 @@ def preview(out: str | Path, num: int = 6, size: Sequence[int] = (192, 256), see
                for c in SFS_CLASSES.classes]
     fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.9 / (rows * (3.2 * h / w + 0.4) + 1.0), 1, 1))
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return viz.save_figure(fig, out, dpi=110, layout=False)
 
 
 def check(config: Any, split: str, limit: int = 0) -> int:

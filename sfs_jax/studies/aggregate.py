@@ -320,10 +320,9 @@ def plot_summary(summary: Summary, path: str | Path) -> Path | None:
     """Per-class IoU bars (mIoU first) with ±1 std error bars; None when nothing has finished."""
     if not summary.groups:
         return None
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from sfs_jax import viz  # chooses the Agg backend
 
     panels = _panels(summary)
     cats = ["mIoU", *summary.class_names]
@@ -353,14 +352,7 @@ def plot_summary(summary: Summary, path: str | Path) -> Path | None:
     axes[-1, 0].set_xticks(x, cats, rotation=30, ha="right")
     split = f" ({summary.split})" if summary.split else ""
     fig.suptitle(f"{summary.name}: IoU per class{split}, mean ± std over seeds", fontsize=12)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(path)
-    return path
+    return viz.save_figure(fig, path, dpi=110)
 
 
 def aggregate(sweep_dir: str | Path, group_by: Sequence[str] | None = None,

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from sfs_jax import viz
+from sfs_jax import files, viz
 from sfs_jax.studies.aggregate import RunResult, load_results
 from sfs_jax.studies.confusion import NONTRAV, TRAV, labelled_confusion
 
@@ -164,8 +164,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows[args.baseline] = {s: fixed for seeds in rows.values() for s in seeds}
     paired = paired_differences(rows, args.baseline, args.metrics)
     stem = args.name or "paired" + (f"_{args.split}" if args.split else "")
-    (sweep_dir / f"{stem}.json").write_text(json.dumps(paired, indent=1) + "\n")
-    (sweep_dir / f"{stem}.md").write_text(to_markdown(paired))
+    files.write_text_atomic(sweep_dir / f"{stem}.json", json.dumps(paired, indent=1) + "\n")
+    files.write_text_atomic(sweep_dir / f"{stem}.md", to_markdown(paired))
     plot_paired(paired, sweep_dir / f"{stem}.png")
     print(json.dumps(paired))
     return 0
