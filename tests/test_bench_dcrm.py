@@ -26,7 +26,8 @@ def test_filter_alternatives_equal_the_materialised_filter():
     kernel = jax.random.normal(keys[2], (k, c * c))
     p_near = dcrm.pudf_pool(z, pool, "nearest")
     pooled = np.asarray(z).reshape(2, 2, pool, 3, pool, c).max(axis=(2, 4))
-    np.testing.assert_allclose(bench_dcrm.blockwise_nearest(h, pooled, kernel, pool),
+    nearest, _ = bench_dcrm.parts(8, 12, c, k, pool)["pooled-grid product, nearest upsampling"]
+    np.testing.assert_allclose(nearest(h, pooled, kernel, np.zeros(c * c, np.float32)),
                                _reference_t(h, p_near, kernel), rtol=1e-5, atol=1e-5)
     p = dcrm.pudf_pool(z, pool)
     np.testing.assert_allclose(bench_dcrm.outer_product(h, p, kernel),

@@ -4,8 +4,8 @@ At the paper's placement DCRM runs on full-resolution scores, and its cost there
 the ≤ 3 % overhead target is reachable at all. This times each part of the module on random
 scores (the generator's 3×3 conv, PUDF's pool + upsample, the 1×1 conv to C² channels and the
 per-pixel mat-vec, the pooled-grid product the module uses instead, the whole module) and two
-other ways of applying the filter without materialising the C² tensor ``W`` (block-wise for
-nearest upsampling; an outer product), so the conclusion in
+other ways of applying the filter without materialising the C² tensor ``W`` (the pooled-grid
+product with nearest upsampling; an outer product), so the conclusion in
 ``docs/BENCHMARKS.md`` can be re-checked on any machine. ``--train-tiles auto 0 2 …`` also
 times the module's training step (forward and backward, batch statistics) at each band height
 of :mod:`sfs_jax.models.dcrm_tiled` (``auto``: the size rule's choice, ``0``: untiled), in
@@ -32,17 +32,6 @@ from sfs_jax.timing import time_fn, time_interleaved
 def _conv3x3(z: jax.Array, kernel: jax.Array) -> jax.Array:
     return jax.lax.conv_general_dilated(z, kernel, (1, 1), "SAME",
                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
-
-
-def blockwise_nearest(h: jax.Array, pooled: jax.Array, kernel: jax.Array, pool: int) -> jax.Array:
-    """``T = Σ_k h_k · (A_k P)`` when ``P`` is constant on pool×pool blocks (nearest upsampling,
-    H and W multiples of ``pool``): the C×C products happen on the pooled grid, so ``W`` is never
-    formed. ``kernel`` is the 1×1 conv's K×C² matrix."""
-    b, hh, ww, k = h.shape
-    c = pooled.shape[-1]
-    q = jnp.einsum("kij,bxyj->bxyki", kernel.reshape(k, c, c), pooled)
-    blocks = h.reshape(b, hh // pool, pool, ww // pool, pool, k)
-    return jnp.einsum("bxsytk,bxyki->bxsyti", blocks, q).reshape(b, hh, ww, c)
 
 
 def outer_product(h: jax.Array, p: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -86,9 +75,10 @@ def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
         "whole DCRM module (eval)": (lambda v, z: module.apply(v, z), (variables, z)),
         "alternative: outer product h x P, matmul": (outer_product, (h, p, kernel)),
     }
-    if height % pool == 0 and width % pool == 0:
-        out["alternative: block-wise, no W (nearest)"] = (
-            lambda h, q, a: blockwise_nearest(h, q, a, pool), (h, pooled, kernel))
+    if height % pool == 0 and width % pool == 0:  # nearest: each pixel reads one pooled cell
+        out["pooled-grid product, nearest upsampling"] = (
+            lambda h, q, a, bias: dcrm_factored.factored_filter(h, a, bias, q, "nearest"),
+            (h, pooled, kernel, jnp.zeros((c * c,))))
     return {name: (jax.jit(fn), args) for name, (fn, args) in out.items()}
 
 
