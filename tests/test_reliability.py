@@ -9,13 +9,14 @@ import os
 import struct
 from pathlib import Path
 
+import _faults
 import numpy as np
 import pytest
 from _tiny_net import tiny_args, tiny_config
 from PIL import Image
 
 from sfs_jax import checkpoint as checkpoint_lib
-from sfs_jax import files, parallel
+from sfs_jax import files
 from sfs_jax.training import evaluate, train
 
 
@@ -124,20 +125,7 @@ def test_a_write_failure_is_one_line_in_train_and_evaluate(trained, tmp_path, ca
 
 
 def test_nan_on_a_fresh_run_says_there_is_no_checkpoint(tmp_path, monkeypatch):
-    real = parallel.create_engine
-
-    def poisoned(*args, **kwargs):
-        engine = real(*args, **kwargs)
-        step_fn = engine.train_step
-
-        def step(state, batch, rng):
-            state, metrics = step_fn(state, batch, rng)
-            return state, dict(metrics, loss=metrics["loss"] * np.nan)
-
-        engine.train_step = step
-        return engine
-
-    monkeypatch.setattr(parallel, "create_engine", poisoned)
+    _faults.wrap_train_steps(monkeypatch, _faults.nan_loss_from_step(0))
     with pytest.raises(train.TrainingDiverged) as e:
         train.run(tiny_config(), tmp_path)
     assert "no checkpoint was saved" in str(e.value) and "is kept" not in str(e.value)
@@ -173,26 +161,10 @@ def tensorboard_view(tb: Path) -> list[tuple[int, str]]:
 
 
 def test_tensorboard_holds_each_step_once_after_a_resume(tmp_path, monkeypatch):
-    real = parallel.create_engine
-    calls = {"n": 0}
-
-    def dying(*args, **kwargs):
-        engine = real(*args, **kwargs)
-        step_fn = engine.train_step
-
-        def step(*a, **k):
-            calls["n"] += 1
-            if calls["n"] == 4:
-                raise KeyboardInterrupt
-            return step_fn(*a, **k)
-
-        engine.train_step = step
-        return engine
-
-    monkeypatch.setattr(parallel, "create_engine", dying)
-    with pytest.raises(KeyboardInterrupt):
-        train.run(tiny_config(), tmp_path)  # logged steps 1-3, checkpoint at 2
-    monkeypatch.setattr(parallel, "create_engine", real)
+    with monkeypatch.context() as m:
+        _faults.wrap_train_steps(m, _faults.interrupt_at_call(4))
+        with pytest.raises(KeyboardInterrupt):
+            train.run(tiny_config(), tmp_path)  # logged steps 1-3, checkpoint at 2
     train.run(tiny_config(), tmp_path)
     loss_steps = sorted(s for s, t in tensorboard_view(tmp_path / "tb") if t == "loss")
     assert loss_steps == [1, 2, 3, 4]

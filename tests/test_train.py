@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import _faults
 import _tiny_net  # noqa: F401  (registers tiny_bn)
 import jax
 import numpy as np
@@ -16,7 +17,6 @@ import pytest
 
 from sfs_jax import checkpoint as checkpoint_lib
 from sfs_jax import config as config_lib
-from sfs_jax import parallel
 from sfs_jax import run as run_lib
 from sfs_jax.training import train
 
@@ -72,27 +72,11 @@ def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
     train.run(config, straight)
 
     # Kill the second run at its third step, after the step-2 checkpoint.
-    real = parallel.create_engine
-    calls = {"n": 0}
-
-    def dying_engine(*args, **kwargs):
-        engine = real(*args, **kwargs)
-        step_fn = engine.train_step
-
-        def step(*a, **k):
-            calls["n"] += 1
-            if calls["n"] == 3:
-                raise KeyboardInterrupt
-            return step_fn(*a, **k)
-
-        engine.train_step = step
-        return engine
-
     killed = tmp_path / "killed"
-    monkeypatch.setattr(parallel, "create_engine", dying_engine)
-    with pytest.raises(KeyboardInterrupt):
-        train.run(config, killed)
-    monkeypatch.setattr(parallel, "create_engine", real)
+    with monkeypatch.context() as m:
+        _faults.wrap_train_steps(m, _faults.interrupt_at_call(3))
+        with pytest.raises(KeyboardInterrupt):
+            train.run(config, killed)
     assert checkpoint_lib.Checkpointer(killed / "checkpoints").all_steps() == [2]
     assert not (killed / "eval.json").exists()
 
@@ -106,25 +90,9 @@ def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
 
 
 def test_nan_guard_keeps_last_good_checkpoint(tmp_path, monkeypatch):
-    config = mechanics_config()
-    real = parallel.create_engine
-
-    def poisoned_engine(*args, **kwargs):
-        engine = real(*args, **kwargs)
-        step_fn = engine.train_step
-
-        def step(state, batch, rng):
-            state, metrics = step_fn(state, batch, rng)
-            if int(jax.device_get(state.step)) >= 3:
-                metrics = dict(metrics, loss=metrics["loss"] * np.nan)
-            return state, metrics
-
-        engine.train_step = step
-        return engine
-
-    monkeypatch.setattr(parallel, "create_engine", poisoned_engine)
+    _faults.wrap_train_steps(monkeypatch, _faults.nan_loss_from_step(3))
     with pytest.raises(train.TrainingDiverged, match="NaN"):
-        train.run(config, tmp_path)
+        train.run(mechanics_config(), tmp_path)
     assert checkpoint_lib.Checkpointer(tmp_path / "checkpoints").all_steps() == [2]
     assert not (tmp_path / "eval.json").exists()
 
