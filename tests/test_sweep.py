@@ -266,13 +266,15 @@ def test_subprocess_failure_is_recorded_with_the_log_tail(tmp_path):
     assert (tmp_path / "model.name=no_such_net" / "sweep_config.py").is_file()
 
 
-def test_eval_split_evaluates_each_finished_run_once(tmp_path, monkeypatch):
+def fake_evaluations(monkeypatch, sweep_dir, broken=()):
+    """Replace the evaluation of a split by one writing a fixed ``eval_<split>.json``; returns
+    the (run, split, checkpoint) calls. Runs in ``broken`` raise instead."""
     from sfs_jax.training import evaluate
 
-    calls, broken = [], {"model.name=swiftnet,dcrm.enabled=True/seed=1"}
+    calls = []
 
     def fake_evaluate(workdir, *, split, checkpoint, out, progress):
-        name = Path(workdir).relative_to(tmp_path).as_posix()
+        name = Path(workdir).relative_to(sweep_dir).as_posix()
         calls.append((name, split, checkpoint))
         if name in broken:
             raise ValueError("no test split here")
@@ -281,6 +283,12 @@ def test_eval_split_evaluates_each_finished_run_once(tmp_path, monkeypatch):
         return {}, Path(out)
 
     monkeypatch.setattr(evaluate, "evaluate_workdir", fake_evaluate)
+    return calls
+
+
+def test_eval_split_evaluates_each_finished_run_once(tmp_path, monkeypatch):
+    broken = {"model.name=swiftnet,dcrm.enabled=True/seed=1"}
+    calls = fake_evaluations(monkeypatch, tmp_path, broken)
     result = runner.run_sweep(tiny_sweep(), tmp_path, run_fn=FakeRun(), progress=False,
                                  eval_splits=["test"])
     assert len(calls) == 8 and {c[1:] for c in calls} == {("test", "best")}
@@ -297,3 +305,15 @@ def test_eval_split_evaluates_each_finished_run_once(tmp_path, monkeypatch):
                                eval_splits=["test"]).ok
     assert again.calls == [] and [c[0] for c in calls] == [
         "model.name=swiftnet,dcrm.enabled=True/seed=1"]
+
+
+def test_eval_split_follows_each_run_so_a_killed_sweep_keeps_them(tmp_path, monkeypatch):
+    calls = fake_evaluations(monkeypatch, tmp_path)
+    with pytest.raises(KeyboardInterrupt):  # the fifth run is killed
+        runner.run_sweep(tiny_sweep(), tmp_path, run_fn=FakeRun(interrupt={"swiftnet-False-0"}),
+                         progress=False, eval_splits=["test"])
+    finished = sorted(p.parent.relative_to(tmp_path).as_posix()
+                      for p in tmp_path.glob("*/seed=*/eval.json"))
+    assert len(finished) == 4
+    assert sorted(c[0] for c in calls) == finished
+    assert all((tmp_path / name / "eval_test.json").is_file() for name in finished)

@@ -105,7 +105,8 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     ``check_values`` runs :func:`preflight` on every config first (default: when training for real,
     i.e. without an injected ``run_fn``). Each of ``eval_splits`` (e.g. ``["test"]``) evaluates
     every finished run's best-on-validation checkpoint on that split into ``eval_<split>.json``
-    (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``.
+    (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``; a
+    run trained here is evaluated as soon as it finishes, the others after the last run.
 
     ``only`` / ``index`` / ``shard`` pick runs (:func:`select_runs`). Several workers may run the
     same sweep folder at once: each run is trained only under its claim (:mod:`.claim`); a run
@@ -134,7 +135,8 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     if run_fn is None:
         run_fn = run_in_subprocess if use_subprocess else _default_run_fn()
     todo = [r for r in selected if states[r.name] != "done"]
-    ran, failed = [], []
+    ran, failed, eval_failed = [], [], []
+    evaluated: set[str] = set()  # runs whose extra splits were tried right after training
     from tqdm import tqdm
 
     bar = tqdm(total=len(selected), initial=len(selected) - len(todo), desc=sweep.name,
@@ -154,15 +156,19 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
                         (failed if error else ran).append(run.name)
                         if error:
                             bar.write(f"run {run.name} failed: {error}")
+                        else:  # now, so a sweep killed later keeps this run's extra splits
+                            for split in eval_splits:
+                                eval_failed += [f"{name}: {split}" for name in evaluate_runs(
+                                    sweep_dir, [run], split, progress=False)]
+                            evaluated.add(run.name)
                     states[run.name] = run_state(workdir)
             bar.update(1)
     finally:
         bar.close()
-    eval_failed = []
-    for split in eval_splits:
+    for split in eval_splits:  # runs finished earlier or by other workers
         eval_failed += [f"{name}: {split}" for name in evaluate_runs(
-            sweep_dir, [r for r in selected if states[r.name] == "done"], split,
-            progress=progress)]
+            sweep_dir, [r for r in selected if states[r.name] == "done"
+                        and r.name not in evaluated], split, progress=progress)]
     if aggregate:
         _aggregate(sweep_dir, eval_splits)
     return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed,
