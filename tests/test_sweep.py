@@ -37,7 +37,7 @@ class FakeRun:
         self.calls.append(key)
         (workdir / "config.json").write_text(config_lib.to_json(config))
         if key in self.interrupt:
-            (workdir / "checkpoints").mkdir()  # a half-done run: resumable, not finished
+            (workdir / "checkpoints").mkdir(exist_ok=True)  # half done: resumable, not finished
             raise self.exc()
         if key in self.fail:
             raise RuntimeError(f"boom in {key}")
@@ -317,3 +317,10 @@ def test_eval_split_follows_each_run_so_a_killed_sweep_keeps_them(tmp_path, monk
     assert len(finished) == 4
     assert sorted(c[0] for c in calls) == finished
     assert all((tmp_path / name / "eval_test.json").is_file() for name in finished)
+    # A finished run without the file is evaluated before the next run trains (and is killed).
+    (tmp_path / finished[0] / "eval_test.json").unlink()
+    calls.clear()
+    with pytest.raises(KeyboardInterrupt):
+        runner.run_sweep(tiny_sweep(), tmp_path, run_fn=FakeRun(interrupt={"swiftnet-False-0"}),
+                         progress=False, eval_splits=["test"])
+    assert [c[0] for c in calls] == [finished[0]]

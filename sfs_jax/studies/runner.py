@@ -105,8 +105,10 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     ``check_values`` runs :func:`preflight` on every config first (default: when training for real,
     i.e. without an injected ``run_fn``). Each of ``eval_splits`` (e.g. ``["test"]``) evaluates
     every finished run's best-on-validation checkpoint on that split into ``eval_<split>.json``
-    (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``; a
-    run trained here is evaluated as soon as it finishes, the others after the last run.
+    (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``.
+    Runs finished earlier are evaluated before the first run trains, a run trained here as soon as
+    it finishes, and runs other workers finished meanwhile after the last: a sweep killed at any
+    point keeps every evaluation it made.
 
     ``only`` / ``index`` / ``shard`` pick runs (:func:`select_runs`). Several workers may run the
     same sweep folder at once: each run is trained only under its claim (:mod:`.claim`); a run
@@ -135,8 +137,10 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     if run_fn is None:
         run_fn = run_in_subprocess if use_subprocess else _default_run_fn()
     todo = [r for r in selected if states[r.name] != "done"]
-    ran, failed, eval_failed = [], [], []
-    evaluated: set[str] = set()  # runs whose extra splits were tried right after training
+    ran, failed = [], []
+    evaluated: set[str] = set()  # runs whose extra splits this worker has tried
+    eval_failed = _evaluate_finished(sweep_dir, [r for r in selected if states[r.name] == "done"],
+                                     eval_splits, evaluated, progress)
     from tqdm import tqdm
 
     bar = tqdm(total=len(selected), initial=len(selected) - len(todo), desc=sweep.name,
@@ -165,10 +169,8 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
             bar.update(1)
     finally:
         bar.close()
-    for split in eval_splits:  # runs finished earlier or by other workers
-        eval_failed += [f"{name}: {split}" for name in evaluate_runs(
-            sweep_dir, [r for r in selected if states[r.name] == "done"
-                        and r.name not in evaluated], split, progress=progress)]
+    eval_failed += _evaluate_finished(sweep_dir, [r for r in selected if states[r.name] == "done"],
+                                      eval_splits, evaluated, progress)
     if aggregate:
         _aggregate(sweep_dir, eval_splits)
     return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed,
@@ -251,6 +253,29 @@ def _aggregate(sweep_dir: Path, eval_splits: Sequence[str]) -> None:
         except Exception as e:  # noqa: BLE001 - the runs are safe; only the summary is missing
             print(f"warning: aggregation of {sweep_dir} ({split or 'eval.json'}) failed: "
                   f"{type(e).__name__}: {e}", file=sys.stderr)
+
+
+def _evaluate_finished(sweep_dir: Path, runs: Sequence[RunSpec], splits: Sequence[str],
+                       tried: set[str], progress: bool) -> list[str]:
+    """The extra splits of finished runs that lack them and that this worker has not tried, each
+    run under its claim (a run another worker holds is left to it); returns the failures as
+    ``'name: split'`` and adds every run tried to ``tried``."""
+    from tqdm import tqdm
+
+    todo = [r for r in runs if r.name not in tried
+            and any(not (sweep_dir / r.name / f"eval_{s}.json").is_file() for s in splits)]
+    failed = []
+    for run in tqdm(todo, desc=f"evaluate {', '.join(splits)}", unit="run",
+                    disable=not progress or not todo, dynamic_ncols=True):
+        held = claim.try_claim(sweep_dir / run.name)
+        if held is None:
+            continue
+        with held:
+            tried.add(run.name)
+            for split in splits:
+                failed += [f"{name}: {split}" for name in evaluate_runs(
+                    sweep_dir, [run], split, progress=False)]
+    return failed
 
 
 def evaluate_runs(sweep_dir: Path, runs: Sequence[RunSpec], split: str, *,
