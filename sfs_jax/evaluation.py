@@ -40,9 +40,11 @@ def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names
                                     source=source)
     wanted = set(spread(count, num_vis))
     position = jax.process_index()  # global index of the next image this process evaluates
-    for batch in tqdm(batches, desc=f"eval {split}", disable=not progress, leave=False,
-                      unit="batch"):
+    bar = tqdm(total=-(-count // jax.process_count()), desc=f"eval {split}", unit="img",
+               disable=not progress, leave=False, dynamic_ncols=True)
+    for batch in batches:
         cm, pred = engine.eval_step(state, engine.put_batch(batch))
+        bar.update(len(batch["name"]))
         confusion = confusion + cm
         take = []
         for i, name in enumerate(batch["name"]):
@@ -55,6 +57,7 @@ def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names
             for s in range(num_seeds):
                 examples[s].extend((np.asarray(batch["image"][i]), np.asarray(batch["label"][i]),
                                     pred[s, i], batch["name"][i]) for i in take)
+    bar.close()
     cm_host = np.asarray(jax.device_get(confusion)).astype(np.int64)
     cm_host = cm_host if vmapped else cm_host[None]
     seconds = round(time.perf_counter() - start, 3)
