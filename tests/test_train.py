@@ -80,13 +80,20 @@ def test_resume_equals_uninterrupted(tmp_path, monkeypatch):
     assert checkpoint_lib.Checkpointer(killed / "checkpoints").all_steps() == [2]
     assert not (killed / "eval.json").exists()
 
-    train.run(config, killed)  # resumes from step 2
+    with monkeypatch.context() as m:  # the clock stands still: the resumed attempt adds 0 s
+        m.setattr(train, "clock", lambda: 0.0)
+        train.run(config, killed)  # resumes from step 2
     assert_trees_close(final_params(straight, config), final_params(killed, config))
     rows = [json.loads(line) for line in (killed / "metrics.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in rows if "loss" in r]
     assert steps == [1, 2, 3, 4]  # the resumed run re-logged steps 3-4 once, nothing doubled
-    assert json.loads((killed / "eval.json").read_text())["miou"] == pytest.approx(
-        json.loads((straight / "eval.json").read_text())["miou"])
+    result = json.loads((killed / "eval.json").read_text())
+    assert result["miou"] == pytest.approx(json.loads((straight / "eval.json").read_text())["miou"])
+    # Training time is carried over the restart in the checkpoint: steps 3-4 (and the result)
+    # show the first attempt's seconds up to its step-2 checkpoint, not zero.
+    seconds = [r["train_seconds"] for r in rows if "loss" in r]
+    assert 0 < seconds[0] <= seconds[1] <= seconds[2] == seconds[3], seconds
+    assert result["train_seconds"] == pytest.approx(seconds[3], abs=0.05)
 
 
 def test_nan_guard_keeps_last_good_checkpoint(tmp_path, monkeypatch):

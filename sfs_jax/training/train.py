@@ -33,6 +33,8 @@ from sfs_jax import data as data_lib
 from sfs_jax import run as run_lib
 from sfs_jax import seeds as seeds_lib
 
+clock = time.perf_counter  # what train_seconds is measured with (a test may stop it)
+
 
 class TrainingDiverged(RuntimeError):
     """The loss or the gradients stopped being finite; the run stopped without saving."""
@@ -82,6 +84,15 @@ class _Group:
     last_val: list[float | None]
     writers: list[Any] = dataclasses.field(default_factory=list)
     loaders: list[Any] = dataclasses.field(default_factory=list)
+    # Seconds of training behind the newest state: earlier attempts' (from the checkpoint) plus
+    # this one's; None when resumed from a checkpoint that did not record them.
+    train_seconds: float | None = 0.0
+    attempt_start: float = 0.0  # clock() when this attempt's first step began
+
+    def seconds_trained(self) -> float | None:
+        if self.train_seconds is None:
+            return None
+        return self.train_seconds + clock() - self.attempt_start
 
     @property
     def base(self) -> ml_collections.ConfigDict:
@@ -139,6 +150,8 @@ def _restore(group: _Group, r: run_lib.Run) -> tuple[Any, int]:
     for loader, ls in zip(group.loaders, loader_states, strict=True):
         loader.set_state(ls)
     group.best = [float(m.get("best_miou", -1.0)) for m in metas]
+    seconds = metas[0].get("train_seconds")
+    group.train_seconds = float(seconds) if seconds is not None else None
     if group.is_main:
         for ck in group.ckpts:  # corrupt ones (or one seed's step ahead): written again below
             for later in [s for s in ck.all_steps() if s > start]:
@@ -167,8 +180,11 @@ def _log(group: _Group, metrics: dict, done: int, speed: float, bar: Any) -> Non
     host = jax.device_get(metrics)
     rows = [{k: float(np.asarray(v)[i] if group.vmapped else v) for k, v in host.items()}
             for i in range(len(group.configs))]
+    seconds = group.seconds_trained()
     for i, row in enumerate(rows):
         row.update(step=done, images_per_s=speed)
+        if seconds is not None:
+            row["train_seconds"] = round(seconds, 1)
         if group.is_main:
             files.append_jsonl(group.workdirs[i] / "metrics.jsonl", row)
             _scalars(group.writers[i], row, done)
@@ -199,7 +215,8 @@ def _save(group: _Group, r: run_lib.Run, state: Any, done: int) -> None:
         last = group.last_val[i]
         ck.save(done, seeds_lib.unstack_tree(host_state, i) if group.vmapped else host_state,
                 loader_state=loader.get_state(),
-                metrics={"miou": last if last is not None else -1.0, "best_miou": group.best[i]})
+                metrics={"miou": last if last is not None else -1.0, "best_miou": group.best[i],
+                         "train_seconds": group.seconds_trained()})
 
 
 def _due(done: int, every: int, last: bool) -> bool:
@@ -216,6 +233,7 @@ def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int) -> Any:
                disable=not (tc.progress and group.is_main), dynamic_ncols=True)
     iterators = [iter(loader) for loader in group.loaders]
     speed = _Speed(start)
+    group.attempt_start = clock()
     try:
         for step in range(start, tc.steps):
             batches = [next(it) for it in iterators]
@@ -236,6 +254,7 @@ def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int) -> Any:
                 _guard(finite, done, group)
                 _save(group, r, state, done)
             bar.update(1)
+        group.train_seconds, group.attempt_start = group.seconds_trained(), clock()
     finally:
         bar.close()
         for ck in group.ckpts:
@@ -249,7 +268,8 @@ def _final_eval(group: _Group, r: run_lib.Run, state: Any) -> list[dict]:
         r.engine, state, base, base.eval.split, r.class_names, num_seeds=len(group.configs),
         num_images=base.eval.num_images, num_vis=base.eval.num_vis)
     for result, vis, w in zip(results, examples, group.workdirs, strict=True):
-        result.update(step=int(base.train.steps), checkpoint="last")
+        result.update(step=int(base.train.steps), checkpoint="last",
+                      train_seconds=group.train_seconds)
         if group.is_main:
             _write_pictures(w, result, vis, r.class_table)
             evaluation.write_result(w / "eval.json", result)
