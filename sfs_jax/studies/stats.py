@@ -139,6 +139,7 @@ def plot_paired(paired: Mapping[str, Any], path: str | Path) -> Path:
                 ax.errorbar([i + 0.18], [s["mean"]], color="black", capsize=4, marker="s",
                             yerr=[[s["mean"] - s["lo"]], [s["hi"] - s["mean"]]])
         ax.axhline(0, color="grey", lw=1, ls="--")
+        ax.set_xlim(-0.5, len(labels) - 0.5)  # a lone row keeps its dots beside its interval
         ax.set_xticks(range(len(labels)), labels, rotation=20, fontsize=7)
         ax.set_title(f"{m}: row − {paired['baseline']}", fontsize=9)
         ax.set_ylabel("points")
