@@ -35,7 +35,8 @@ def sweep_dir(tmp_path: Path) -> Path:
     runs = []
     van = {"model.name": "bisenet", "model.dcrm.enabled": False}
     dcrm = {"model.name": "bisenet", "model.dcrm.enabled": True}
-    runs.append(write_run(tmp_path, "v/seed=0", {**van, "seed": 0}, ev(0.50, 0.2, 0.1)))
+    runs.append(write_run(tmp_path, "v/seed=0", {**van, "seed": 0},
+                          {**ev(0.50, 0.2, 0.1), "train_seconds": 5400.0}))
     runs.append(write_run(tmp_path, "v/seed=1", {**van, "seed": 1}, ev(0.54, 0.4, 0.1)))
     runs.append(write_run(tmp_path, "v/seed=2", {**van, "seed": 2}, ev(0.58, None, 0.1)))
     runs.append(write_run(tmp_path, "d/seed=0", {**dcrm, "seed": 0}, ev(0.60, 0.7, 0.3)))
@@ -83,6 +84,7 @@ def test_summary_files(sweep_dir):
     assert "| BiSeNet / vanilla | 3 | 54.00 ± 4.00 | 30.00 ± 14.14 (n=2) | 10.00 ± 0.00 |" in md
     assert "| BiSeNet / DCRM | 1 | **60.00** | **70.00** | **30.00** |" in md
     assert "| d/seed=1 | failed |  |" in md and "RuntimeError: out of memory" in md
+    assert "| v/seed=0 | done | 50.00 | 1.50 |" in md and "| v/seed=1 | done | 54.00 |  |" in md
     rows = list(csv.DictReader((sweep_dir / "summary.csv").open()))
     assert [r["group"] for r in rows] == ["BiSeNet / vanilla", "BiSeNet / DCRM"]
     assert rows[0]["model.name"] == "bisenet" and rows[0]["model.dcrm.enabled"] == "false"

@@ -53,6 +53,7 @@ class RunResult:
     config: dict[str, Any] | None  # flattened config.json (or the sweep's overrides)
     eval: dict[str, Any] | None
     error: str | None = None
+    train_seconds: float | None = None  # from the run's own eval.json, whatever the split
 
 
 @dataclasses.dataclass(frozen=True)
@@ -112,9 +113,11 @@ def _result(sweep_dir: Path, name: str, entry: Mapping[str, Any], split: str | N
     state = "done" if evaluation is not None else entry.get("state") or "pending"
     if state == "done" and evaluation is None:
         state = "partial"
+    own = evaluation if split is None else files.read_json(workdir / "eval.json")
     return RunResult(name=name, group=entry.get("group") or str(Path(name).parent),
                      label=entry.get("label"), seed=entry.get("seed"), state=state,
-                     config=config, eval=evaluation, error=error if evaluation is None else None)
+                     config=config, eval=evaluation, error=error if evaluation is None else None,
+                     train_seconds=(own or {}).get("train_seconds"))
 
 
 def load_results(sweep_dir: str | Path, split: str | None = None
@@ -266,10 +269,12 @@ def to_markdown(summary: Summary) -> str:
             out.append("| " + " | ".join([g.label, str(n), *cells]) + " |")
     else:
         out.append("No run has finished yet.")
-    out += ["", "## Runs", "", "| run | state | mIoU (%) |", "|---|---|--:|"]
+    out += ["", "## Runs", "", "| run | state | mIoU (%) | training (h) |", "|---|---|--:|--:|"]
     for r in summary.results:
         miou = (r.eval or {}).get("miou")
-        out.append(f"| {r.name} | {r.state} | {'' if miou is None else f'{100 * miou:.2f}'} |")
+        hours = "" if r.train_seconds is None else f"{r.train_seconds / 3600:.2f}"
+        out.append(f"| {r.name} | {r.state} | {'' if miou is None else f'{100 * miou:.2f}'} "
+                   f"| {hours} |")
     failed = [r for r in summary.results if r.state == "failed" and r.error]
     if failed:
         out += ["", "## Failures", ""]
