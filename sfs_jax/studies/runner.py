@@ -161,9 +161,7 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
                         if error:
                             bar.write(f"run {run.name} failed: {error}")
                         else:  # now, so a sweep killed later keeps this run's extra splits
-                            for split in eval_splits:
-                                eval_failed += [f"{name}: {split}" for name in evaluate_runs(
-                                    sweep_dir, [run], split, progress=False)]
+                            eval_failed += evaluate_splits(sweep_dir, run, eval_splits)
                             evaluated.add(run.name)
                     states[run.name] = run_state(workdir)
             bar.update(1)
@@ -272,32 +270,29 @@ def _evaluate_finished(sweep_dir: Path, runs: Sequence[RunSpec], splits: Sequenc
             continue
         with held:
             tried.add(run.name)
-            for split in splits:
-                failed += [f"{name}: {split}" for name in evaluate_runs(
-                    sweep_dir, [run], split, progress=False)]
+            failed += evaluate_splits(sweep_dir, run, splits)
     return failed
 
 
-def evaluate_runs(sweep_dir: Path, runs: Sequence[RunSpec], split: str, *,
-                  progress: bool = True) -> list[str]:
-    """``eval_<split>.json`` (best checkpoint by validation mIoU) for every run lacking it; returns
-    the names of the runs whose evaluation failed (each reported, none stops the others)."""
-    from tqdm import tqdm
-
+def evaluate_splits(sweep_dir: Path, run: RunSpec, splits: Sequence[str]) -> list[str]:
+    """``eval_<split>.json`` (best checkpoint by validation mIoU) for each split the finished
+    ``run`` lacks; returns the failures as ``'name: split'`` (each reported, none stops the
+    others)."""
     from sfs_jax.training import evaluate
 
     failed = []
-    todo = [r for r in runs if not (sweep_dir / r.name / f"eval_{split}.json").is_file()]
-    for run in tqdm(todo, desc=f"evaluate {split}", unit="run", disable=not progress or not todo,
-                    dynamic_ncols=True):
-        workdir = sweep_dir / run.name
+    workdir = sweep_dir / run.name
+    for split in splits:
+        out = workdir / f"eval_{split}.json"
+        if out.is_file():
+            continue
         try:
-            evaluate.evaluate_workdir(workdir, split=split, checkpoint="best",
-                                      out=workdir / f"eval_{split}.json", progress=False)
+            evaluate.evaluate_workdir(workdir, split=split, checkpoint="best", out=out,
+                                      progress=False)
         except Exception as e:  # noqa: BLE001 - one failed evaluation must not stop the others
             print(f"evaluation of {run.name} on '{split}' failed: {type(e).__name__}: {e}",
                   file=sys.stderr)
-            failed.append(run.name)
+            failed.append(f"{run.name}: {split}")
         finally:
             _release_memory()
     return failed
