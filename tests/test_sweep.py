@@ -78,8 +78,24 @@ def test_expand_crosses_seeds_and_layers_overrides():
     assert len({r.group for r in runs}) == 4
 
 
+def test_both_table2_files_have_the_papers_rows():
+    """The paper's data and the synthetic benchmark ablate DCRM the same way, the static row
+    being a k×k convolution on the scores (the paper's wording), not the pooled shared matrix."""
+    paper, synthetic = (spec_lib.load_sweep(REPO / "experiments" / f"{n}.py")
+                        for n in ("table2_ablation", "table2_synthetic"))
+    assert paper.entries == synthetic.entries and paper.fixed == synthetic.fixed
+    assert paper.seeds == synthetic.seeds == (0, 1, 2, 3, 4)
+    assert paper.base != synthetic.base
+    rows = dict(paper.entries)
+    assert list(rows) == ["vanilla", "DCRM", "static conv 3x3", "DCRM without ASN",
+                          "pooled shared matrix"]
+    assert (rows["static conv 3x3"]["model.dcrm.filter"],
+            rows["static conv 3x3"]["model.dcrm.conv_kernel"]) == ("conv", 3)
+    assert rows["pooled shared matrix"]["model.dcrm.filter"] == "static"
+
+
 def test_table_sweep_files_expand_to_the_papers_sizes():
-    sizes = {"table1_dcrm": 30, "table2_ablation": 20, "table3_compare": 45,
+    sizes = {"table1_dcrm": 30, "table2_ablation": 25, "table3_compare": 45,
              "table4_hparams": 35}
     for name, size in sizes.items():
         sweep = spec_lib.load_sweep(REPO / "experiments" / f"{name}.py")
