@@ -108,3 +108,15 @@ def test_dcrm_train_benchmark_times_both_networks_on_one_batch(capsys):
     assert out["dcrm_to_vanilla"] == pytest.approx(out["dcrm_ms_per_step"]
                                                    / out["vanilla_ms_per_step"])
     assert out["vanilla_ms_per_step"] > 0 and out["latency_ms"] == out["dcrm_ms_per_step"]
+
+
+def test_dtype_train_benchmark_times_both_dtypes_on_one_batch(capsys):
+    assert benchmark.main(["--what", "dtype-train", "--runs", "2", "--warmup", "1",
+                           "--config.model.name=tiny_bench", "--config.model.dcrm.hidden=(4,)",
+                           "--config.data.crop=(16,16)", "--config.data.batch_size=2",
+                           "--config.data.synthetic_size=(16,16)"]) == 0
+    out = last_json(capsys)
+    assert (out["what"], out["batch"], out["width"]) == ("dtype-train", 2, 16)
+    assert out["bfloat16_to_float32"] == pytest.approx(out["bfloat16_ms_per_step"]
+                                                       / out["float32_ms_per_step"])
+    assert out["float32_ms_per_step"] > 0 and out["latency_ms"] == out["bfloat16_ms_per_step"]

@@ -28,7 +28,8 @@ sequential runs do), timed in rotating rounds; the ratios are the throughput gai
 
 ``--what dcrm-train`` times one training step of the config's network with DCRM against the
 same network without it (same batch, rotating rounds; ``dcrm_tiled`` says whether the size rule
-ran DCRM in bands): what DCRM costs a training run at this size.
+ran DCRM in bands): what DCRM costs a training run at this size. ``--what dtype-train`` times
+the config's training step with float32 and with bfloat16 compute in the same way.
 
 It prints a table, then ONE JSON object as the last line (``model``, ``height``, ``width``,
 ``batch``, ``latency_ms``, ``fps`` and the rest; ``vanilla`` and ``dcrm_overhead`` with
@@ -87,7 +88,8 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, ml_collections.
     p.add_argument("--matmul-size", type=int, default=2048,
                    help="size of the float32 matmul timed as the machine's ceiling (0: skip)")
     p.add_argument("--num-classes", type=int, help="default: the config's class table")
-    p.add_argument("--what", choices=("model", "loader", "seeds", "dcrm-train"), default="model")
+    p.add_argument("--what", default="model",
+                   choices=("model", "loader", "seeds", "dcrm-train", "dtype-train"))
     p.add_argument("--seeds", type=int, default=5, help="seeds trained at once (--what seeds)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(rest)
@@ -262,6 +264,11 @@ def format_table(result: dict[str, Any]) -> str:
                 f"{result['width']}: vanilla {result['vanilla_ms_per_step']:.0f} ms, + DCRM "
                 f"({'tiled' if result['dcrm_tiled'] else 'untiled'}) "
                 f"{result['dcrm_ms_per_step']:.0f} ms ({result['dcrm_to_vanilla']:.2f}×)")
+    if result.get("what") == "dtype-train":
+        return (f"{result['model']}{' + DCRM' if result['dcrm'] else ''} training step, batch "
+                f"{result['batch']}, {result['height']}×{result['width']}: float32 "
+                f"{result['float32_ms_per_step']:.0f} ms, bfloat16 "
+                f"{result['bfloat16_ms_per_step']:.0f} ms ({result['bfloat16_to_float32']:.2f}×)")
     rows = [("DCRM" if result["dcrm"]["enabled"] else "vanilla", result)]
     if "vanilla" in result:
         rows.append(("vanilla", result["vanilla"]))
@@ -295,6 +302,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             result = training.benchmark_seeds(config, args)
         elif args.what == "dcrm-train":
             result = training.benchmark_dcrm_train(config, args)
+        elif args.what == "dtype-train":
+            result = training.benchmark_dtype_train(config, args)
         else:
             from sfs_jax import classes
 

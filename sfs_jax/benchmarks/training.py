@@ -1,6 +1,7 @@
 """Training-side benchmarks: the input pipeline against the step (``--what loader``), several
-seeds in one program against sequential runs (``--what seeds``), and the training step with
-DCRM against without (``--what dcrm-train``); all are reached through
+seeds in one program against sequential runs (``--what seeds``), the training step with
+DCRM against without (``--what dcrm-train``) and in bfloat16 against float32 (``--what
+dtype-train``); all are reached through
 ``python -m sfs_jax.benchmark``."""
 
 from __future__ import annotations
@@ -118,20 +119,19 @@ def benchmark_seeds(config: ml_collections.ConfigDict, args: argparse.Namespace
     return result
 
 
-def benchmark_dcrm_train(config: ml_collections.ConfigDict, args: argparse.Namespace
-                         ) -> dict[str, Any]:
-    """One training step of the config's network with DCRM against the same network without it,
-    on the same batch, in rotating rounds: what DCRM costs a training run at this size."""
+def time_train_variants(config: ml_collections.ConfigDict,
+                        variants: dict[str, dict[str, Any]], args: argparse.Namespace
+                        ) -> dict[str, float]:
+    """Median seconds of one training step of each variant (``{name: config overrides}``) on the
+    same batch, in rotating rounds, so that the machine's load drifts evenly over them all."""
     from sfs_jax import data as data_lib
     from sfs_jax import run as run_lib
-    from sfs_jax.models import dcrm_tiled
     from sfs_jax.timing import time_interleaved
 
     batch = next(iter(data_lib.make_train_loader(config.data, config.seed, num_steps=1)))
     candidates, states = {}, {}
-    for name, enabled in (("dcrm", True), ("vanilla", False)):
-        run = run_lib.build_run(config_lib.apply_overrides(config,
-                                                           {"model.dcrm.enabled": enabled}))
+    for name, overrides in variants.items():
+        run = run_lib.build_run(config_lib.apply_overrides(config, overrides))
         placed, key = run.engine.put_batch(batch), jax.random.key(args.seed)
         states[name] = run.state
 
@@ -141,7 +141,19 @@ def benchmark_dcrm_train(config: ml_collections.ConfigDict, args: argparse.Names
 
         candidates[name] = (step, ())
     times = time_interleaved(candidates, runs=args.runs, warmup=args.warmup)
-    seconds = {name: statistics.median(ts) for name, ts in times.items()}
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def benchmark_dcrm_train(config: ml_collections.ConfigDict, args: argparse.Namespace
+                         ) -> dict[str, Any]:
+    """One training step of the config's network with DCRM against the same network without it,
+    on the same batch, in rotating rounds: what DCRM costs a training run at this size."""
+    from sfs_jax import data as data_lib
+    from sfs_jax import run as run_lib
+    from sfs_jax.models import dcrm_tiled
+
+    seconds = time_train_variants(config, {"dcrm": {"model.dcrm.enabled": True},
+                                           "vanilla": {"model.dcrm.enabled": False}}, args)
     bs = int(config.data.batch_size)
     shape = (bs, int(config.data.crop[0]), int(config.data.crop[1]),
              len(data_lib.class_table(config.data)))
@@ -153,6 +165,24 @@ def benchmark_dcrm_train(config: ml_collections.ConfigDict, args: argparse.Names
             "vanilla_ms_per_step": 1e3 * seconds["vanilla"],
             "dcrm_to_vanilla": seconds["dcrm"] / seconds["vanilla"],
             "latency_ms": 1e3 * seconds["dcrm"], "fps": bs / seconds["dcrm"], "runs": args.runs}
+
+
+def benchmark_dtype_train(config: ml_collections.ConfigDict, args: argparse.Namespace
+                          ) -> dict[str, Any]:
+    """One training step of the config's network (its DCRM setting as it is) with float32 and
+    with bfloat16 compute (``train.dtype``; parameters stay float32), same batch, rotating
+    rounds: whether this machine's bf16 units make training faster at this size."""
+    seconds = time_train_variants(config, {dt: {"train.dtype": dt}
+                                           for dt in ("float32", "bfloat16")}, args)
+    bs = int(config.data.batch_size)
+    return {"what": "dtype-train", "model": config.model.name,
+            "dcrm": bool(config.model.dcrm.enabled), "batch": bs,
+            "height": int(config.data.crop[0]), "width": int(config.data.crop[1]),
+            "float32_ms_per_step": 1e3 * seconds["float32"],
+            "bfloat16_ms_per_step": 1e3 * seconds["bfloat16"],
+            "bfloat16_to_float32": seconds["bfloat16"] / seconds["float32"],
+            "latency_ms": 1e3 * seconds["bfloat16"], "fps": bs / seconds["bfloat16"],
+            "runs": args.runs}
 
 
 # ----------------------------------------------------------------------------- output
