@@ -172,6 +172,39 @@ def test_asn_adjustments_sum_to_zero(filter_):
     assert np.abs(delta.sum(-1)).max() <= 1e-5
 
 
+@pytest.mark.parametrize("loss", ["ohem", "ce"])
+def test_asn_is_invisible_to_the_softmax_losses_and_the_argmax(loss):
+    """ASN subtracts a per-pixel constant over classes, which a softmax loss and the argmax do
+    not see: with the same parameters, DCRM with and without ASN have the same loss, the same
+    gradients and the same predictions; only the raw scores differ. (So Table 2's "DCRM without
+    ASN" row trains the same function as DCRM and can differ from it only by rounding.)"""
+    from sfs_jax.losses import segmentation_loss
+
+    z = _z(13) / 3.0
+    labels = jax.random.randint(jax.random.key(14), z.shape[:3], 0, C)
+    train_config = {"loss": loss, "ohem_thresh": 0.7, "ohem_min_kept_div": 16, "aux_weight": 0.0}
+    modules = {a: DCRM(C, asn=a, pool=S, hidden=(8,)) for a in (True, False)}
+    variables = _randomise(_init(modules[True], z), seed=15, scale=0.1)
+
+    def loss_of(params, asn):
+        out = modules[asn].apply({**variables, "params": params}, z)
+        return segmentation_loss(out, [], labels, train_config)[0], out
+
+    results = {a: jax.jit(jax.value_and_grad(loss_of, has_aux=True), static_argnums=1)(
+        variables["params"], a) for a in (True, False)}
+    (loss_asn, out_asn), grads_asn = results[True]
+    (loss_raw, out_raw), grads_raw = results[False]
+    shift = np.asarray(out_raw) - np.asarray(out_asn)
+    assert np.abs(shift).max() > 1e-2  # the scores do differ …
+    np.testing.assert_allclose(shift, shift[..., :1].repeat(C, -1), atol=1e-5)  # … by a constant
+    np.testing.assert_array_equal(np.argmax(out_asn, -1), np.argmax(out_raw, -1))
+    np.testing.assert_allclose(float(loss_asn), float(loss_raw), rtol=1e-6)
+    for g_asn, g_raw in zip(jax.tree.leaves(grads_asn), jax.tree.leaves(grads_raw), strict=True):
+        np.testing.assert_allclose(np.asarray(g_asn), np.asarray(g_raw), rtol=1e-4,
+                                   atol=1e-6 * float(np.abs(np.asarray(g_asn)).max()))
+    assert max(float(np.abs(np.asarray(g)).max()) for g in jax.tree.leaves(grads_asn)) > 1e-3
+
+
 @pytest.mark.parametrize(
     "filter_,asn,upsample",
     [("dynamic", True, "bilinear"), ("dynamic", True, "nearest"), ("dynamic", False, "bilinear"),
