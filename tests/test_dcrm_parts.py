@@ -76,6 +76,15 @@ def test_versions_are_written_for_paired_stats_and_kept_on_rerun(dcrm_workdir, t
                                        list(r.class_table.names))
     assert full["confusion"] == own["confusion"]
     assert "| seed 0 | dynamic_only |" in (out / "dcrm_parts_val.md").read_text()
+    names = list(r.class_table.names)
+    bias = np.asarray(jax.device_get(r.state.params)["dcrm"]["gen_out"]["bias"])
+    bias = bias.reshape(len(names), len(names))
+    t, n = names.index("Traversable curb"), names.index("Non-traversable curb")
+    contrast = printed["runs"][0]["curb_contrast"]
+    magnitudes = [abs(v) for v in contrast.values()]
+    assert magnitudes == sorted(magnitudes, reverse=True) and max(magnitudes) > 0
+    for j, name in enumerate(names):
+        assert contrast[name] == pytest.approx(bias[t, j] - bias[n, j], abs=1e-7)
 
     stats.main([str(out), "--baseline", "full"])
     paired = json.loads((out / "paired.json").read_text())

@@ -79,6 +79,17 @@ def curb_figures(summary: Mapping[str, Any]) -> dict[str, float | None]:
             "non-trav→trav": points(cm[n, t] / cm[n].sum()) if cm[n].sum() else None}
 
 
+def curb_contrast(params: Mapping[str, Any], names: Sequence[str]) -> dict[str, float]:
+    """Row ``b[trav] − b[non-trav]`` of the static part's C×C matrix: how much each class's pooled
+    score raises the traversable curb's adjustment over the non-traversable curb's (the context
+    rule would put braille block first), largest magnitude first."""
+    c = len(names)
+    b = np.asarray(filter_head(params)["bias"], np.float64).reshape(c, c)
+    t, n = (list(names).index(k) for k in CURBS)
+    row = b[t] - b[n]
+    return {names[j]: float(row[j]) for j in np.argsort(-np.abs(row))}
+
+
 def evaluate_versions(workdir: str | Path, out: str | Path, split: str = "val",
                       num_images: int = 0, progress: bool = False) -> dict[str, Any]:
     """Evaluate the four versions of one run's DCRM; returns ``{version: figures}`` and its seed."""
@@ -100,7 +111,8 @@ def evaluate_versions(workdir: str | Path, out: str | Path, split: str = "val",
             summary["workdir"] = str(workdir)
             files.write_text_atomic(path, json.dumps(summary, indent=1))
         figures[version] = curb_figures(summary)
-    return {"workdir": str(workdir), "seed": seed, "split": split, "versions": figures}
+    return {"workdir": str(workdir), "seed": seed, "split": split, "versions": figures,
+            "curb_contrast": curb_contrast(params, names)}
 
 
 def format_markdown(results: Sequence[Mapping[str, Any]]) -> str:
@@ -112,6 +124,11 @@ def format_markdown(results: Sequence[Mapping[str, Any]]) -> str:
             lines.append(f"| seed {res['seed']} | {version} | " + " | ".join(
                 "–" if f[k] is None else f"{f[k]:.2f}"
                 for k in ("miou", *CURBS, "trav→non-trav", "non-trav→trav")) + " |")
+    lines.append("\nStatic matrix, traversable − non-traversable curb row (pooled input: weight), "
+                 "largest three:\n")
+    for res in results:
+        top = list(res["curb_contrast"].items())[:3]
+        lines.append(f"- seed {res['seed']}: " + ", ".join(f"{k} {v:+.3f}" for k, v in top))
     return "\n".join(lines) + "\n"
 
 
