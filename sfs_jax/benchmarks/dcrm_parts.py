@@ -1,27 +1,28 @@
 """What a trained DCRM's two filter parts each do (issue 17's mechanism question, end to end).
 
-DCRM's per-pixel filter is ``W(x) = h(x)·K + b`` (``FilterHead``, the generator's last layer): the
-kernel ``K`` makes it differ from pixel to pixel (the *dynamic* part, what the paper is about) and
-the bias ``b`` is one C×C matrix every pixel shares (the *static* part: Table 2's "pooled shared
-matrix" row). The adjustment ``T = W·P`` is linear in ``(K, b)``, and so is ASN, so switching one
-part off (its parameters set to zero) leaves exactly the other part's adjustment. Each of a run's
-four versions is evaluated on a split:
+DCRM's per-pixel filter is ``W(x) = h(x)·K + b`` (``FilterHead``: the generator's features ``h``,
+its last layer's kernel ``K`` and bias ``b``). Over a split's pixels it splits into the one
+matrix every pixel shares, its mean ``W̄ = E[h]·K + b`` (``h`` are ReLU features, so ``E[h]·K``
+is part of it, not only ``b``), and what differs from pixel to pixel, ``(h − E[h])·K``. The
+adjustment ``T = W·P`` and ASN are linear in ``(K, b)``, so each part can be switched off exactly
+by setting parameters. A run's four versions are evaluated on a split:
 
 * ``full``: the run as trained;
-* ``static_only``: ``K = 0``, every pixel gets the same filter;
-* ``dynamic_only``: ``b = 0``;
-* ``none``: both zero, the network's scores before DCRM.
+* ``shared_only``: ``K = 0``, ``b = W̄``: every pixel gets the mean filter (what the "pooled
+  shared matrix" row of Table 2 could learn at best);
+* ``per_pixel_only``: ``b = −E[h]·K``: the filter's variation around its mean alone;
+* ``none``: ``K = b = 0``, the network's scores before DCRM.
 
 In a run trained end to end the network has adapted to its DCRM, so ``none`` is not a vanilla
 network: the drops say how much of the trained result each part carries, not what DCRM adds over
 training without it (Table 2 answers that). Each version writes
-``OUT/<version>/seed=<the run's seed>/eval.json``, so for several seeds of a row
+``OUT/<version>/seed=<the run's seed>/eval.json`` (one ``OUT`` per row and split), so
 
     python -m sfs_jax.benchmarks.dcrm_parts --workdirs W/DCRM/seed=0 W/DCRM/seed=1 --out OUT
     python -m sfs_jax.studies.stats OUT --baseline full
 
-gives the paired differences to the trained module. Existing files are kept (a rerun resumes).
-Prints one JSON object last.
+gives the paired differences to the trained module. A rerun keeps the files on record (it resumes)
+and refuses one written for another run, split or image count. Prints one JSON object last.
 """
 
 from __future__ import annotations
@@ -32,17 +33,16 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import flax.linen as nn
 import jax
 import numpy as np
 
+from sfs_jax import data as data_lib
 from sfs_jax import evaluation, files, run
+from sfs_jax.models.dcrm import DCRM
+from sfs_jax.models.layers import ConvBNReLU
 
-VERSIONS = {  # name: (keep the dynamic part K, keep the static part b)
-    "full": (True, True),
-    "static_only": (False, True),
-    "dynamic_only": (True, False),
-    "none": (False, False),
-}
+VERSIONS = ("full", "shared_only", "per_pixel_only", "none")
 CURBS = ("Traversable curb", "Non-traversable curb")
 
 
@@ -55,13 +55,51 @@ def filter_head(params: Mapping[str, Any], workdir: str | Path = "") -> Mapping[
     return head
 
 
-def version_params(params: Mapping[str, Any], keep_dynamic: bool, keep_static: bool
+def mean_features(r: run.Run, params: Mapping[str, Any], batch_stats: Mapping[str, Any],
+                  split: str, num_images: int = 0) -> np.ndarray:
+    """``E[h]``: the generator's features averaged over every pixel of the split (DCRM's input
+    taken from the network as it runs, the generator's layers applied to it in eval mode)."""
+    hidden = [int(w) for w in r.config.model.dcrm.hidden]
+
+    def features(variables: Any, images: jax.Array) -> jax.Array:
+        inputs = []
+
+        def grab(next_fun, args, kwargs, context):
+            if isinstance(context.module, DCRM) and context.method_name == "__call__":
+                inputs.append(args[0])
+            return next_fun(*args, **kwargs)
+
+        with nn.intercept_methods(grab):
+            r.model.apply(variables, images, train=False)
+        h = inputs[0]
+        for i, width in enumerate(hidden):
+            layer = {k: variables[k]["dcrm"][f"gen_{i}"] for k in ("params", "batch_stats")}
+            h = ConvBNReLU(width, 3).apply(layer, h, False)
+        return h
+
+    features = jax.jit(features)
+    variables = {"params": params, "batch_stats": batch_stats}
+    total, count = 0.0, 0
+    for batch in data_lib.eval_batches(r.config.data, split, num_images=num_images):
+        real = np.array([name is not None for name in batch["name"]])
+        h = np.asarray(features(variables, batch["image"]), np.float64)[real]
+        total, count = total + h.sum(axis=(0, 1, 2)), count + h[..., 0].size
+    return np.asarray(total / max(count, 1), np.float32)
+
+
+def version_params(params: Mapping[str, Any], version: str, mean_h: np.ndarray
                    ) -> dict[str, Any]:
-    """``params`` with DCRM's dynamic (``kernel``) and/or static (``bias``) part set to zero."""
+    """``params`` with DCRM's last layer set for ``version`` (see the module docstring)."""
     head = filter_head(params)
-    kept = {"kernel": head["kernel"] if keep_dynamic else np.zeros_like(head["kernel"]),
-            "bias": head["bias"] if keep_static else np.zeros_like(head["bias"])}
-    return {**params, "dcrm": {**params["dcrm"], "gen_out": kept}}
+    kernel, bias = np.asarray(head["kernel"]), np.asarray(head["bias"])
+    shared = mean_h @ kernel[0, 0] + bias  # W̄, flattened C×C
+    zero = np.zeros_like(kernel)
+    kept = {"full": (kernel, bias), "shared_only": (zero, shared),
+            "per_pixel_only": (kernel, bias - shared), "none": (zero, np.zeros_like(bias))}
+    if version not in kept:
+        raise ValueError(f"unknown version {version!r} (known: {VERSIONS})")
+    k, b = kept[version]
+    return {**params, "dcrm": {**params["dcrm"], "gen_out": {"kernel": k, "bias": b}}}
 
 
 def curb_figures(summary: Mapping[str, Any]) -> dict[str, float | None]:
@@ -79,44 +117,57 @@ def curb_figures(summary: Mapping[str, Any]) -> dict[str, float | None]:
             "non-trav→trav": points(cm[n, t] / cm[n].sum()) if cm[n].sum() else None}
 
 
-def curb_contrast(params: Mapping[str, Any], names: Sequence[str]) -> dict[str, float]:
-    """Row ``b[trav] − b[non-trav]`` of the static part's C×C matrix: how much each class's pooled
-    score raises the traversable curb's adjustment over the non-traversable curb's (the context
-    rule would put braille block first), largest magnitude first."""
+def curb_contrast(shared: np.ndarray, names: Sequence[str]) -> dict[str, float]:
+    """Row ``W̄[trav] − W̄[non-trav]`` of the mean filter (flattened C×C ``shared``): how much
+    each class's pooled score raises the traversable curb's adjustment over the non-traversable
+    curb's, largest magnitude first."""
     c = len(names)
-    b = np.asarray(filter_head(params)["bias"], np.float64).reshape(c, c)
+    w = np.asarray(shared, np.float64).reshape(c, c)
     t, n = (list(names).index(k) for k in CURBS)
-    row = b[t] - b[n]
+    row = w[t] - w[n]
     return {names[j]: float(row[j]) for j in np.argsort(-np.abs(row))}
+
+
+def _on_record(path: Path, expected: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The summary already at ``path``, if any; one written for another run is an error."""
+    if not path.is_file():
+        return None
+    summary = json.loads(path.read_text())
+    for key, value in expected.items():
+        if summary.get(key) != value:
+            raise ValueError(f"{path} holds {key}={summary.get(key)!r}, not {value!r}: "
+                             f"use another --out for another run, split or image count")
+    return summary
 
 
 def evaluate_versions(workdir: str | Path, out: str | Path, split: str = "val",
                       num_images: int = 0, progress: bool = False) -> dict[str, Any]:
-    """Evaluate the four versions of one run's DCRM; returns ``{version: figures}`` and its seed."""
+    """Evaluate the four versions of one run's DCRM; returns their figures and the run's seed."""
     r = run.load_run(workdir)
-    params = jax.device_get(r.state.params)
-    filter_head(params, workdir)
-    seed = int(r.config.seed)
-    names = list(r.class_table.names)
+    host = jax.device_get(r.engine.get_state(r.state))
+    filter_head(host.params, workdir)
+    seed, names = int(r.config.seed), list(r.class_table.names)
+    mean_h = mean_features(r, host.params, host.batch_stats, split, num_images)
+    expected = {"workdir": str(workdir), "split": split, "requested_images": num_images}
     figures = {}
-    for version, (keep_dynamic, keep_static) in VERSIONS.items():
+    for version in VERSIONS:
         path = Path(out) / version / f"seed={seed}" / "eval.json"
-        if path.is_file():
-            summary = json.loads(path.read_text())
-        else:
-            state = r.engine.put_state(r.state.replace(
-                params=version_params(params, keep_dynamic, keep_static)))
+        summary = _on_record(path, expected)
+        if summary is None:
+            state = r.engine.put_state(host.replace(
+                params=version_params(host.params, version, mean_h)))
             summary, _ = evaluation.evaluate_split(r.engine, state, r.config, split, names,
                                                    num_images=num_images, progress=progress)
-            summary["workdir"] = str(workdir)
+            summary.update(expected)
             files.write_text_atomic(path, json.dumps(summary, indent=1))
         figures[version] = curb_figures(summary)
+    shared = version_params(host.params, "shared_only", mean_h)["dcrm"]["gen_out"]["bias"]
     return {"workdir": str(workdir), "seed": seed, "split": split, "versions": figures,
-            "curb_contrast": curb_contrast(params, names)}
+            "curb_contrast": curb_contrast(shared, names)}
 
 
 def format_markdown(results: Sequence[Mapping[str, Any]]) -> str:
-    """One table row per (run, version)."""
+    """One table row per (run, version), then each run's largest curb-contrast weights."""
     head = ["run", "version", "mIoU", *CURBS, "trav→non-trav", "non-trav→trav"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for res in results:
@@ -124,8 +175,8 @@ def format_markdown(results: Sequence[Mapping[str, Any]]) -> str:
             lines.append(f"| seed {res['seed']} | {version} | " + " | ".join(
                 "–" if f[k] is None else f"{f[k]:.2f}"
                 for k in ("miou", *CURBS, "trav→non-trav", "non-trav→trav")) + " |")
-    lines.append("\nStatic matrix, traversable − non-traversable curb row (pooled input: weight), "
-                 "largest three:\n")
+    lines.append("\nMean filter W̄, traversable − non-traversable curb row (pooled input: "
+                 "weight), largest three:\n")
     for res in results:
         top = list(res["curb_contrast"].items())[:3]
         lines.append(f"- seed {res['seed']}: " + ", ".join(f"{k} {v:+.3f}" for k, v in top))
