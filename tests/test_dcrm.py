@@ -172,8 +172,11 @@ def test_asn_adjustments_sum_to_zero(filter_):
     assert np.abs(delta.sum(-1)).max() <= 1e-5
 
 
-@pytest.mark.parametrize("loss", ["ohem", "ce"])
-def test_asn_is_invisible_to_the_softmax_losses_and_the_argmax(loss):
+@pytest.mark.parametrize("loss,thresh,tile", [
+    ("ohem", 0.7, None),  # most pixels hard: OHEM keeps those below the threshold
+    ("ohem", 0.01, 4),  # few hard pixels: OHEM's top-k branch; DCRM in bands of 4 rows
+    ("ce", 0.7, None)])
+def test_asn_is_invisible_to_the_softmax_losses_and_the_argmax(loss, thresh, tile):
     """ASN subtracts a per-pixel constant over classes, which a softmax loss and the argmax do
     not see: with the same parameters, DCRM with and without ASN have the same loss, the same
     gradients and the same predictions; only the raw scores differ. (So Table 2's "DCRM without
@@ -182,8 +185,9 @@ def test_asn_is_invisible_to_the_softmax_losses_and_the_argmax(loss):
 
     z = _z(13) / 3.0
     labels = jax.random.randint(jax.random.key(14), z.shape[:3], 0, C)
-    train_config = {"loss": loss, "ohem_thresh": 0.7, "ohem_min_kept_div": 16, "aux_weight": 0.0}
-    modules = {a: DCRM(C, asn=a, pool=S, hidden=(8,)) for a in (True, False)}
+    train_config = {"loss": loss, "ohem_thresh": thresh, "ohem_min_kept_div": 16,
+                    "aux_weight": 0.0}
+    modules = {a: DCRM(C, asn=a, pool=S, hidden=(8,), tile=tile) for a in (True, False)}
     variables = _randomise(_init(modules[True], z), seed=15, scale=0.1)
 
     def loss_of(params, asn):
