@@ -82,11 +82,15 @@ def test_interleaved_rounds_rotate_order():
     assert {k: len(v) for k, v in times.items()} == {"a": 2, "b": 2, "c": 2}
 
 
+#: a tiny network, batch and scene for the training-step benchmarks
+TINY_TRAIN = ["--config.model.name=tiny_bench", "--config.model.dcrm.hidden=(4,)",
+              "--config.data.crop=(16,16)", "--config.data.batch_size=2",
+              "--config.data.synthetic_size=(16,16)"]
+
+
 def test_seeds_benchmark_reports_vmapped_against_sequential(capsys):
     assert benchmark.main(["--what", "seeds", "--seeds", "2", "--runs", "1", "--warmup", "1",
-                           "--config.model.name=tiny_bench", "--config.model.dcrm.hidden=(4,)",
-                           "--config.data.crop=(16,16)", "--config.data.batch_size=2",
-                           "--config.data.synthetic_size=(16,16)"]) == 0
+                           *TINY_TRAIN]) == 0
     out = last_json(capsys)
     assert (out["what"], out["seeds"], out["batch"]) == ("seeds", 2, 2)
     for batching in ("vmap", "map"):
@@ -99,9 +103,7 @@ def test_seeds_benchmark_reports_vmapped_against_sequential(capsys):
 
 def test_dcrm_train_benchmark_times_both_networks_on_one_batch(capsys):
     assert benchmark.main(["--what", "dcrm-train", "--runs", "2", "--warmup", "1",
-                           "--config.model.name=tiny_bench", "--config.model.dcrm.hidden=(4,)",
-                           "--config.data.crop=(16,16)", "--config.data.batch_size=2",
-                           "--config.data.synthetic_size=(16,16)"]) == 0
+                           *TINY_TRAIN]) == 0
     out = last_json(capsys)
     assert (out["what"], out["batch"], out["height"], out["dcrm_tiled"]) == (
         "dcrm-train", 2, 16, False)
@@ -112,9 +114,7 @@ def test_dcrm_train_benchmark_times_both_networks_on_one_batch(capsys):
 
 def test_dtype_train_benchmark_times_both_dtypes_on_one_batch(capsys):
     assert benchmark.main(["--what", "dtype-train", "--runs", "2", "--warmup", "1",
-                           "--config.model.name=tiny_bench", "--config.model.dcrm.hidden=(4,)",
-                           "--config.data.crop=(16,16)", "--config.data.batch_size=2",
-                           "--config.data.synthetic_size=(16,16)"]) == 0
+                           *TINY_TRAIN]) == 0
     out = last_json(capsys)
     assert (out["what"], out["batch"], out["width"]) == ("dtype-train", 2, 16)
     assert out["bfloat16_to_float32"] == pytest.approx(out["bfloat16_ms_per_step"]
