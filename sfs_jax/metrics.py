@@ -1,4 +1,4 @@
-"""Evaluation metrics: confusion matrix, IoU, mIoU.
+"""Evaluation metrics: confusion matrix, IoU, mIoU, and reading them back from an ``eval.json``.
 
 Convention: ``cm[t, p]`` counts pixels of true class ``t`` predicted as ``p``. The confusion matrix
 is built on the device (jit-able, int32 per batch) and accumulated on the host in int64, where a
@@ -7,7 +7,8 @@ long evaluation cannot overflow; IoUs are computed from the accumulated matrix.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import jax
@@ -83,3 +84,39 @@ which classes are mistaken for which stays readable after the run).
         "pixel_accuracy": json_safe(float(np.trace(cm) / total) if total else float("nan")),
         "confusion": cm.tolist(),
     }
+
+
+# ------------------------------------------------------------ reading an eval.json summary
+
+
+def labelled_confusion(evaluation: Mapping[str, Any]) -> tuple[list[str], np.ndarray | None]:
+    """``eval.json``'s class names (the order of its ``iou``) and its confusion matrix (rows
+    true, columns predicted), ``None`` for an evaluation written before it was kept."""
+    names, cm = list(evaluation.get("iou") or {}), evaluation.get("confusion")
+    if cm is None:
+        return names, None
+    cm = np.asarray(cm, np.float64)
+    if cm.shape != (len(names), len(names)):
+        raise ValueError(f"confusion of shape {cm.shape} for {len(names)} classes")
+    return names, cm
+
+
+def confusion_share(evaluation: Mapping[str, Any], truth: str, predicted: str) -> float | None:
+    """Share of the ``truth`` pixels predicted ``predicted`` (``eval.json``'s ``confusion``, in
+    the order of its ``iou``); None without a confusion matrix or a ``truth`` pixel."""
+    names, cm = labelled_confusion(evaluation)
+    if cm is None or truth not in names or predicted not in names:
+        return None
+    row = cm[names.index(truth)]
+    return float(row[names.index(predicted)] / row.sum()) if row.sum() else None
+
+
+def metric_value(evaluation: Mapping[str, Any], metric: str) -> float | None:
+    """``'miou'``, a class name of ``eval.json``'s ``iou``, or ``'A→B'``: the share of class A's
+    pixels predicted B (:func:`confusion_share`). NaN / absent → None."""
+    if "→" in metric:
+        return confusion_share(evaluation, *metric.split("→", 1))
+    v = evaluation.get("miou") if metric == "miou" else (evaluation.get("iou") or {}).get(metric)
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return None
+    return float(v)

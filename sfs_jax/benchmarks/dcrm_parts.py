@@ -8,8 +8,8 @@ adjustment ``T = W·P`` and ASN are linear in ``(K, b)``, so each part can be sw
 by setting parameters. A run's four versions are evaluated on a split:
 
 * ``full``: the run as trained;
-* ``shared_only``: ``K = 0``, ``b = W̄``: every pixel gets the mean filter (what the "pooled
-  shared matrix" row of Table 2 could learn at best);
+* ``shared_only``: ``K = 0``, ``b = W̄``: every pixel gets the mean filter (one filter shared
+  by all pixels, as in Table 2's "pooled shared matrix" row, here this run's own mean);
 * ``per_pixel_only``: ``b = −E[h]·K``: the filter's variation around its mean alone;
 * ``none``: ``K = b = 0``, the network's scores before DCRM.
 
@@ -38,7 +38,7 @@ import jax
 import numpy as np
 
 from sfs_jax import data as data_lib
-from sfs_jax import evaluation, files, run
+from sfs_jax import evaluation, files, metrics, run
 from sfs_jax.models.dcrm import DCRM
 from sfs_jax.models.layers import ConvBNReLU
 
@@ -87,12 +87,18 @@ def mean_features(r: run.Run, params: Mapping[str, Any], batch_stats: Mapping[st
     return np.asarray(total / max(count, 1), np.float32)
 
 
+def mean_filter(params: Mapping[str, Any], mean_h: np.ndarray) -> np.ndarray:
+    """``W̄ = E[h]·K + b``, the filter averaged over the split's pixels (flattened C×C)."""
+    head = filter_head(params)
+    return mean_h @ np.asarray(head["kernel"])[0, 0] + np.asarray(head["bias"])
+
+
 def version_params(params: Mapping[str, Any], version: str, mean_h: np.ndarray
                    ) -> dict[str, Any]:
     """``params`` with DCRM's last layer set for ``version`` (see the module docstring)."""
     head = filter_head(params)
     kernel, bias = np.asarray(head["kernel"]), np.asarray(head["bias"])
-    shared = mean_h @ kernel[0, 0] + bias  # W̄, flattened C×C
+    shared = mean_filter(params, mean_h)
     zero = np.zeros_like(kernel)
     kept = {"full": (kernel, bias), "shared_only": (zero, shared),
             "per_pixel_only": (kernel, bias - shared), "none": (zero, np.zeros_like(bias))}
@@ -105,16 +111,10 @@ def version_params(params: Mapping[str, Any], version: str, mean_h: np.ndarray
 def curb_figures(summary: Mapping[str, Any]) -> dict[str, float | None]:
     """mIoU, both curbs' IoU and each curb's share taken for the other, in points (``None``
     where the split has none of the class)."""
-    names = list(summary["iou"])
-    cm = np.asarray(summary["confusion"], np.float64)
-    t, n = (names.index(c) for c in CURBS)
-
-    def points(value: float | None) -> float | None:
-        return None if value is None else 100 * float(value)
-
-    return {"miou": points(summary["miou"]), **{c: points(summary["iou"][c]) for c in CURBS},
-            "trav→non-trav": points(cm[t, n] / cm[t].sum()) if cm[t].sum() else None,
-            "non-trav→trav": points(cm[n, t] / cm[n].sum()) if cm[n].sum() else None}
+    t, n = CURBS
+    read = {"miou": "miou", t: t, n: n, "trav→non-trav": f"{t}→{n}", "non-trav→trav": f"{n}→{t}"}
+    values = {key: metrics.metric_value(summary, metric) for key, metric in read.items()}
+    return {key: None if v is None else 100 * v for key, v in values.items()}
 
 
 def curb_contrast(shared: np.ndarray, names: Sequence[str]) -> dict[str, float]:
@@ -161,9 +161,8 @@ def evaluate_versions(workdir: str | Path, out: str | Path, split: str = "val",
             summary.update(expected)
             files.write_text_atomic(path, json.dumps(summary, indent=1))
         figures[version] = curb_figures(summary)
-    shared = version_params(host.params, "shared_only", mean_h)["dcrm"]["gen_out"]["bias"]
     return {"workdir": str(workdir), "seed": seed, "split": split, "versions": figures,
-            "curb_contrast": curb_contrast(shared, names)}
+            "curb_contrast": curb_contrast(mean_filter(host.params, mean_h), names)}
 
 
 def format_markdown(results: Sequence[Mapping[str, Any]]) -> str:

@@ -22,21 +22,10 @@ from typing import Any
 import numpy as np
 
 from sfs_jax import files, viz
+from sfs_jax.metrics import labelled_confusion
 from sfs_jax.studies.naming import safe_name
 
 TRAV, NONTRAV = "Traversable curb", "Non-traversable curb"
-
-
-def labelled_confusion(evaluation: Mapping[str, Any]) -> tuple[list[str], np.ndarray | None]:
-    """``eval.json``'s class names (the order of its ``iou``) and its confusion matrix (rows
-    true, columns predicted), ``None`` for an evaluation written before it was kept."""
-    names, cm = list(evaluation.get("iou") or {}), evaluation.get("confusion")
-    if cm is None:
-        return names, None
-    cm = np.asarray(cm, np.float64)
-    if cm.shape != (len(names), len(names)):
-        raise ValueError(f"confusion of shape {cm.shape} for {len(names)} classes")
-    return names, cm
 
 
 def row_shares(evaluation: Mapping[str, Any]) -> tuple[list[str], np.ndarray]:

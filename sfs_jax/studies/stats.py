@@ -24,8 +24,9 @@ from typing import Any
 import numpy as np
 
 from sfs_jax import files, viz
+from sfs_jax.metrics import metric_value
 from sfs_jax.studies.aggregate import RunResult, load_results
-from sfs_jax.studies.confusion import NONTRAV, TRAV, labelled_confusion
+from sfs_jax.studies.confusion import NONTRAV, TRAV
 
 #: Default metrics: mIoU, both curbs' IoU, and how often each curb is taken for the other.
 METRICS = ("miou", TRAV, NONTRAV, f"{TRAV}→{NONTRAV}", f"{NONTRAV}→{TRAV}")
@@ -44,27 +45,6 @@ def t_interval(diffs: Sequence[float], level: float = 0.95) -> dict[str, Any]:
     t = float(stats.t.ppf(0.5 + level / 2, n - 1))
     half = t * sd / math.sqrt(n)
     return {"mean": mean, "sd": sd, "n": n, "lo": mean - half, "hi": mean + half, "t": t}
-
-
-def confusion_share(evaluation: Mapping[str, Any], truth: str, predicted: str) -> float | None:
-    """Share of the ``truth`` pixels predicted ``predicted`` (``eval.json``'s ``confusion``, in
-    the order of its ``iou``); None without a confusion matrix or a ``truth`` pixel."""
-    names, cm = labelled_confusion(evaluation)
-    if cm is None or truth not in names or predicted not in names:
-        return None
-    row = cm[names.index(truth)]
-    return float(row[names.index(predicted)] / row.sum()) if row.sum() else None
-
-
-def metric_value(evaluation: Mapping[str, Any], metric: str) -> float | None:
-    """``'miou'``, a class name of ``eval.json``'s ``iou``, or ``'A→B'``: the share of class A's
-    pixels predicted B (:func:`confusion_share`). NaN / absent → None."""
-    if "→" in metric:
-        return confusion_share(evaluation, *metric.split("→", 1))
-    v = evaluation.get("miou") if metric == "miou" else (evaluation.get("iou") or {}).get(metric)
-    if v is None or (isinstance(v, float) and math.isnan(v)):
-        return None
-    return float(v)
 
 
 def by_group_and_seed(results: Sequence[RunResult]) -> dict[str, dict[int, Mapping[str, Any]]]:
