@@ -234,9 +234,11 @@ def test_failed_run_is_recorded_and_others_continue(tmp_path):
     assert "Failures" in summary and "boom in bisenet-True-1" in summary
     # A second invocation retries only the failed run; success clears its error.
     retry = FakeRun()
-    assert sweep_cli.main([str(sweep_file), "--workdir", str(out), "--no-progress"],
-                          run_fn=retry) == 0
+    kept = tmp_path / "kept"
+    assert sweep_cli.main([str(sweep_file), "--workdir", str(out), "--no-progress",
+                           "--archive", str(kept)], run_fn=retry) == 0
     assert retry.calls == ["bisenet-True-1"] and not (bad / "error.json").exists()
+    assert len(list(kept.glob("*/seed=*/eval.json"))) == 8  # every finished run, not only this one
 
 
 def test_cli_dry_run_only_and_unknown_key(tmp_path, capsys):
@@ -340,3 +342,22 @@ def test_eval_split_follows_each_run_so_a_killed_sweep_keeps_them(tmp_path, monk
         runner.run_sweep(tiny_sweep(), tmp_path, run_fn=FakeRun(interrupt={"swiftnet-False-0"}),
                          progress=False, eval_splits=["test"])
     assert [c[0] for c in calls] == [finished[0]]
+
+
+def test_archive_follows_each_run_so_a_lost_machine_keeps_them(tmp_path, monkeypatch):
+    fake_evaluations(monkeypatch, tmp_path / "scratch")
+    kept = tmp_path / "kept"
+    with pytest.raises(KeyboardInterrupt):  # the fifth run is killed
+        runner.run_sweep(tiny_sweep(), tmp_path / "scratch", progress=False,
+                         run_fn=FakeRun(interrupt={"swiftnet-False-0"}), eval_splits=["test"],
+                         archive_dir=kept)
+    archived = sorted(p.parent.relative_to(kept).as_posix() for p in kept.glob("*/*/eval.json"))
+    assert len(archived) == 4
+    assert all((kept / name / "eval_test.json").is_file() for name in archived)
+    assert not list(kept.rglob("checkpoints"))
+    # The machine is gone: a bare folder elsewhere finishes the rest into the same archive.
+    fake_evaluations(monkeypatch, tmp_path / "next")
+    assert runner.run_sweep(tiny_sweep(), tmp_path / "next", run_fn=FakeRun(), progress=False,
+                            eval_splits=["test"], archive_dir=kept).ok
+    record = json.loads((kept / "sweep.json").read_text())
+    assert [r["state"] for r in record["runs"]] == ["done"] * 8

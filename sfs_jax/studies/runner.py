@@ -19,7 +19,7 @@ import ml_collections
 from sfs_jax import config as config_lib
 from sfs_jax import files
 from sfs_jax.studies import aggregate as aggregate_lib
-from sfs_jax.studies import claim
+from sfs_jax.studies import archive, claim
 from sfs_jax.studies.record import SweepRecord, config_diff, now, run_state
 from sfs_jax.studies.spec import (
     RunSpec,
@@ -96,7 +96,8 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
               base: str | Path | None = None, dry_run: bool = False, progress: bool = True,
               aggregate: bool = True, check_values: bool | None = None,
               eval_splits: Sequence[str] = (), index: int | None = None,
-              shard: tuple[int, int] | None = None) -> SweepResult:
+              shard: tuple[int, int] | None = None,
+              archive_dir: str | Path | None = None) -> SweepResult:
     """Validate every run, then train the unfinished ones in order (see the module docstring).
 
     ``run_fn(config, workdir)`` trains one run (default :func:`sfs_jax.training.train.run`); it
@@ -108,7 +109,9 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``.
     Runs finished earlier are evaluated before the first run trains, a run trained here as soon as
     it finishes, and runs other workers finished meanwhile after the last: a sweep killed at any
-    point keeps every evaluation it made.
+    point keeps every evaluation it made. With ``archive_dir`` each run's small files are copied
+    there (:mod:`.archive`) as soon as it and its extra splits are done, and every finished run's
+    after the last, so a sweep whose machine goes away keeps what it finished.
 
     ``only`` / ``index`` / ``shard`` pick runs (:func:`select_runs`). Several workers may run the
     same sweep folder at once: each run is trained only under its claim (:mod:`.claim`); a run
@@ -163,12 +166,16 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
                         else:  # now, so a sweep killed later keeps this run's extra splits
                             eval_failed += evaluate_splits(sweep_dir, run, eval_splits)
                             evaluated.add(run.name)
+                            if archive_dir is not None:
+                                archive.archive(sweep_dir, archive_dir, only=run.name)
                     states[run.name] = run_state(workdir)
             bar.update(1)
     finally:
         bar.close()
     eval_failed += _evaluate_finished(sweep_dir, [r for r in selected if states[r.name] == "done"],
                                       eval_splits, evaluated, progress)
+    if archive_dir is not None:
+        archive.archive(sweep_dir, archive_dir)
     if aggregate:
         _aggregate(sweep_dir, eval_splits)
     return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed,

@@ -9,6 +9,11 @@ data order, see tests/test_study.py), so it is tighter than comparing the rows' 
 
 writes ``STEM.{json,md,png}`` (default ``paired[_SPLIT]``) next to ``sweep.json`` and prints the
 JSON last; a second baseline needs its own ``--name``, or it overwrites the first's files.
+
+``--earlier PAIRED.json`` (repeatable) adds the per-seed differences of an earlier ``paired.json``
+for seeds whose run folders are gone (a machine that went with its scratch disk): the intervals
+are then over the union of seeds, and ``earlier_seeds`` names the seeds taken from files. A seed
+both sources hold must have the same difference, which checks that the two describe one study.
 """
 
 from __future__ import annotations
@@ -83,6 +88,40 @@ def paired_differences(rows: Mapping[str, Mapping[int, Mapping[str, Any]]], base
     return out
 
 
+def merge_earlier(paired: Mapping[str, Any], earlier: Mapping[str, Any], source: str = "earlier"
+                  ) -> dict[str, Any]:
+    """``paired`` with the per-seed differences of ``earlier`` (same baseline) added for the seeds
+    it lacks, intervals recomputed; rows or metrics only ``earlier`` holds are kept as they were.
+    A seed in both with differences further apart than 1e-6 points raises, naming ``source``."""
+    if earlier.get("baseline") != paired["baseline"]:
+        raise ValueError(f"{source}: baseline '{earlier.get('baseline')}', not "
+                         f"'{paired['baseline']}'")
+    metrics = list(paired["metrics"]) + [m for m in earlier.get("metrics", [])
+                                         if m not in paired["metrics"]]
+    rows: dict[str, Any] = {}
+    taken: dict[str, list[int]] = {}
+    for label in list(paired["rows"]) + [r for r in earlier["rows"] if r not in paired["rows"]]:
+        now, old = paired["rows"].get(label, {}), earlier["rows"].get(label, {})
+        rows[label] = {}
+        for m in metrics:
+            seeds = {int(s): float(d) for s, d in (now.get(m) or {}).get("per_seed", {}).items()}
+            for s, d in (old.get(m) or {}).get("per_seed", {}).items():
+                s = int(s)
+                if s not in seeds:
+                    seeds[s] = float(d)
+                    taken.setdefault(label, []).append(s)
+                elif abs(seeds[s] - float(d)) > 1e-6:
+                    raise ValueError(f"{source}: row '{label}', {m}, seed {s}: {float(d):+.6f} "
+                                     f"there, {seeds[s]:+.6f} here; not the same study")
+            ordered = dict(sorted(seeds.items()))
+            rows[label][m] = {"per_seed": ordered, **t_interval(list(ordered.values()))}
+    earlier_seeds = {label: sorted(set(s)) for label, s in taken.items()}
+    merged = {**paired, "metrics": metrics, "rows": rows}
+    merged["earlier_seeds"] = {**paired.get("earlier_seeds", {}), **earlier_seeds}
+    merged["earlier"] = [*paired.get("earlier", []), source]
+    return merged
+
+
 def to_markdown(paired: Mapping[str, Any]) -> str:
     metrics = paired["metrics"]
     lines = [f"Paired difference to **{paired['baseline']}** (points ×100 of IoU, or of the share "
@@ -98,6 +137,9 @@ def to_markdown(paired: Mapping[str, Any]) -> str:
             else:
                 cells.append(f"{s['mean']:+.2f} [{s['lo']:+.2f}, {s['hi']:+.2f}] (n={s['n']})")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    for label, seeds in paired.get("earlier_seeds", {}).items():
+        lines.append(f"\n{label}: seeds {', '.join(map(str, seeds))} from "
+                     f"{', '.join(paired.get('earlier', []))} (their run folders are gone).")
     return "\n".join(lines) + "\n"
 
 
@@ -134,6 +176,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="an eval.json that is the baseline of every seed (e.g. a frozen net's)")
     p.add_argument("--split", default=None)
     p.add_argument("--metrics", nargs="+", default=list(METRICS))
+    p.add_argument("--earlier", action="append", default=[], metavar="PAIRED_JSON",
+                   help="an earlier paired.json whose seeds' folders are gone (repeatable)")
     p.add_argument("--name", default="",
                    help="stem of the output files (default: paired[_SPLIT])")
     args = p.parse_args(argv)
@@ -144,6 +188,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         fixed = json.loads(Path(args.baseline_eval).read_text())
         rows[args.baseline] = {s: fixed for seeds in rows.values() for s in seeds}
     paired = paired_differences(rows, args.baseline, args.metrics)
+    for path in args.earlier:
+        earlier = files.read_json(path)
+        if earlier is None:
+            raise SystemExit(f"error: {path}: no such paired.json")
+        paired = merge_earlier(paired, earlier, str(path))
     stem = args.name or "paired" + (f"_{args.split}" if args.split else "")
     files.write_text_atomic(sweep_dir / f"{stem}.json", json.dumps(paired, indent=1) + "\n")
     files.write_text_atomic(sweep_dir / f"{stem}.md", to_markdown(paired))

@@ -36,6 +36,9 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--eval-split", dest="eval_splits", action="append", default=[],
                    metavar="SPLIT", help="also evaluate every finished run's best checkpoint on "
                    "SPLIT (e.g. test) into eval_SPLIT.json and summary_SPLIT.* (repeatable)")
+    p.add_argument("--archive", metavar="DIR", help="copy each finished run's small files "
+                   "(config, evaluations, metrics; no checkpoints) into DIR as it finishes, "
+                   "e.g. a results folder under git that outlives the machine")
     cluster = p.add_argument_group("several machines / workers")
     cluster.add_argument("--index", type=int, metavar="I",
                          help="train only run I of the --dry-run listing (a job-array task id)")
@@ -71,6 +74,7 @@ def emit_slurm(args: argparse.Namespace, runs: int, sweep_name: str, sweep_dir: 
     extra = [a for k, v in (("--base", args.base), ("--only", args.only)) if v for a in (k, v)]
     extra += [a for item in args.set for a in ("--set", item)]
     extra += [a for split in args.eval_splits for a in ("--eval-split", split)]
+    extra += ["--archive", args.archive] if args.archive else []
     opts = slurm.SlurmOptions(partition=args.slurm_partition, gpus=args.slurm_gpus,
                               cpus=args.slurm_cpus, mem=args.slurm_mem, time=args.slurm_time,
                               max_parallel=args.slurm_max_parallel, account=args.slurm_account,
@@ -102,7 +106,7 @@ def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
                            run_fn=run_fn, use_subprocess=args.subprocess, base=args.base,
                            dry_run=listing_only, progress=not args.no_progress,
                            eval_splits=args.eval_splits, index=args.index, shard=args.shard,
-                           aggregate=not args.no_aggregate)
+                           aggregate=not args.no_aggregate, archive_dir=args.archive)
         if args.emit_slurm:
             return emit_slurm(args, len(result.selected), sweep.name, sweep_dir)
     except (SweepError, FileNotFoundError, KeyError, ValueError) as e:

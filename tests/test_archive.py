@@ -1,0 +1,111 @@
+"""Results that outlive their machine: archiving a sweep's small files, and intervals over seeds
+whose run folders are gone (``stats --earlier``)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from sfs_jax.studies import aggregate, archive, stats
+
+
+def ev(miou: float, trav: float) -> dict:
+    return {"miou": miou, "iou": {"Traversable curb": trav}, "num_images": 4, "split": "val"}
+
+
+def make_sweep(root: Path, evals: dict[str, dict | None]) -> Path:
+    """A sweep folder with one run per name; ``None`` = a started run without ``eval.json``."""
+    runs = []
+    for name, evaluation in evals.items():
+        row, seed = name.split("/seed=")
+        workdir = root / name
+        (workdir / "checkpoints" / "100").mkdir(parents=True)
+        (workdir / "checkpoints" / "100" / "state").write_bytes(b"\0" * 64)
+        (workdir / "config.json").write_text(json.dumps({"seed": int(seed), "row": row}))
+        (workdir / "metrics.jsonl").write_text('{"step": 100, "loss": 1.0}\n')
+        if evaluation is not None:
+            (workdir / "eval.json").write_text(json.dumps(evaluation))
+            (workdir / "eval_test.json").write_text(json.dumps({**evaluation, "split": "test"}))
+        runs.append({"name": name, "group": row, "label": row, "seed": int(seed),
+                     "state": "running", "overrides": {"seed": int(seed)}})
+    (root / "sweep.json").write_text(json.dumps({"name": "t2", "group_by": None, "runs": runs}))
+    return root
+
+
+def test_archive_copies_finished_runs_small_files_only(tmp_path):
+    sweep = make_sweep(tmp_path / "scratch", {"vanilla/seed=0": ev(0.5, 0.1),
+                                              "DCRM/seed=0": ev(0.6, 0.2),
+                                              "DCRM/seed=1": None})
+    out = tmp_path / "kept"
+    assert sorted(archive.archive(sweep, out)) == ["DCRM/seed=0", "vanilla/seed=0"]
+    kept = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
+    assert kept == ["DCRM/seed=0/config.json", "DCRM/seed=0/eval.json",
+                    "DCRM/seed=0/eval_test.json", "DCRM/seed=0/metrics.jsonl",
+                    "sweep.json", "vanilla/seed=0/config.json", "vanilla/seed=0/eval.json",
+                    "vanilla/seed=0/eval_test.json", "vanilla/seed=0/metrics.jsonl"]
+    states = {r["name"]: r["state"] for r in json.loads((out / "sweep.json").read_text())["runs"]}
+    assert states == {"vanilla/seed=0": "done", "DCRM/seed=0": "done",
+                      "DCRM/seed=1": "not archived"}
+    assert archive.archive(sweep, out) == []  # nothing new the second time
+    results, _ = aggregate.load_results(out, "test")
+    assert {r.name: r.eval["miou"] for r in results if r.eval} == {"vanilla/seed=0": 0.5,
+                                                                    "DCRM/seed=0": 0.6}
+
+
+def test_archive_keeps_runs_whose_machine_is_gone_and_refuses_other_results(tmp_path):
+    out = tmp_path / "kept"
+    archive.archive(make_sweep(tmp_path / "machine1", {"vanilla/seed=0": ev(0.5, 0.1),
+                                                       "vanilla/seed=1": None}), out)
+    # the next machine starts a bare sweep folder and finishes seed 1 only
+    second = make_sweep(tmp_path / "machine2", {"vanilla/seed=0": None,
+                                                "vanilla/seed=1": ev(0.55, 0.2)})
+    assert archive.archive(second, out) == ["vanilla/seed=1"]
+    states = {r["name"]: r["state"] for r in json.loads((out / "sweep.json").read_text())["runs"]}
+    assert states == {"vanilla/seed=0": "done", "vanilla/seed=1": "done"}
+    third = make_sweep(tmp_path / "machine3", {"vanilla/seed=1": ev(0.70, 0.2)})
+    with pytest.raises(archive.ArchiveError, match=r"vanilla/seed=1/eval.json"):
+        archive.archive(third, out)
+    assert json.loads((out / "vanilla/seed=1/eval.json").read_text())["miou"] == 0.55
+    assert archive.main([str(tmp_path / "nowhere"), str(out)]) == 2
+
+
+def _paired(per_seed: dict[int, float]) -> dict:
+    return {"baseline": "vanilla", "metrics": ["miou"],
+            "rows": {"DCRM": {"miou": {"per_seed": per_seed,
+                                       **stats.t_interval(list(per_seed.values()))}}}}
+
+
+def test_merge_earlier_equals_the_intervals_over_all_seeds():
+    whole = _paired({0: 1.0, 1: -0.5, 2: 2.0, 3: 0.25})
+    now = _paired({0: 1.0, 3: 0.25})
+    earlier = json.loads(json.dumps(_paired({0: 1.0, 1: -0.5, 2: 2.0})))  # str keys, as on disk
+    merged = stats.merge_earlier(now, earlier, "old/paired.json")
+    got, want = merged["rows"]["DCRM"]["miou"], whole["rows"]["DCRM"]["miou"]
+    assert list(got["per_seed"]) == [0, 1, 2, 3]
+    for key in ("mean", "sd", "lo", "hi", "n"):
+        assert math.isclose(got[key], want[key])
+    assert merged["earlier_seeds"] == {"DCRM": [1, 2]}
+    assert "seeds 1, 2 from old/paired.json" in stats.to_markdown(merged)
+
+
+def test_merge_earlier_refuses_another_study():
+    with pytest.raises(ValueError, match=r"old.json: row 'DCRM', miou, seed 0"):
+        stats.merge_earlier(_paired({0: 1.0, 3: 0.2}), _paired({0: 1.5, 1: 0.0}), "old.json")
+    other = {**_paired({1: 0.0}), "baseline": "static"}
+    with pytest.raises(ValueError, match="baseline 'static'"):
+        stats.merge_earlier(_paired({0: 1.0}), other, "old.json")
+
+
+def test_stats_cli_with_earlier_pairs(tmp_path):
+    sweep = make_sweep(tmp_path / "s", {"vanilla/seed=3": ev(0.50, 0.1),
+                                        "DCRM/seed=3": ev(0.51, 0.1)})
+    earlier = tmp_path / "paired_test.json"
+    earlier.write_text(json.dumps(_paired({1: -0.5, 2: 2.0})))
+    assert stats.main([str(sweep), "--split", "test", "--metrics", "miou",
+                       "--earlier", str(earlier)]) == 0
+    out = json.loads((sweep / "paired_test.json").read_text())["rows"]["DCRM"]["miou"]
+    assert out["n"] == 3 and sorted(out["per_seed"]) == ["1", "2", "3"]
+    assert math.isclose(out["per_seed"]["3"], 1.0)
