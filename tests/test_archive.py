@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 from pathlib import Path
 
 import pytest
 
+from sfs_jax import config as config_lib
 from sfs_jax.studies import aggregate, archive, stats
 
 
@@ -16,7 +18,13 @@ def ev(miou: float, trav: float) -> dict:
     return {"miou": miou, "iou": {"Traversable curb": trav}, "num_images": 4, "split": "val"}
 
 
-def make_sweep(root: Path, evals: dict[str, dict | None]) -> Path:
+def config_json(seed: int, **overrides) -> str:
+    return config_lib.to_json(config_lib.apply_overrides(config_lib.base_config(),
+                                                         {"seed": seed, **overrides}))
+
+
+def make_sweep(root: Path, evals: dict[str, dict | None], metrics: str = "1.0",
+               **overrides) -> Path:
     """A sweep folder with one run per name; ``None`` = a started run without ``eval.json``."""
     runs = []
     for name, evaluation in evals.items():
@@ -24,8 +32,8 @@ def make_sweep(root: Path, evals: dict[str, dict | None]) -> Path:
         workdir = root / name
         (workdir / "checkpoints" / "100").mkdir(parents=True)
         (workdir / "checkpoints" / "100" / "state").write_bytes(b"\0" * 64)
-        (workdir / "config.json").write_text(json.dumps({"seed": int(seed), "row": row}))
-        (workdir / "metrics.jsonl").write_text('{"step": 100, "loss": 1.0}\n')
+        (workdir / "config.json").write_text(config_json(int(seed), **overrides))
+        (workdir / "metrics.jsonl").write_text(f'{{"step": 100, "loss": {metrics}}}\n')
         if evaluation is not None:
             (workdir / "eval.json").write_text(json.dumps(evaluation))
             (workdir / "eval_test.json").write_text(json.dumps({**evaluation, "split": "test"}))
@@ -41,7 +49,8 @@ def test_archive_copies_finished_runs_small_files_only(tmp_path):
                                               "DCRM/seed=1": None})
     out = tmp_path / "kept"
     assert sorted(archive.archive(sweep, out)) == ["DCRM/seed=0", "vanilla/seed=0"]
-    kept = sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file())
+    kept = sorted(p.relative_to(out).as_posix() for p in out.rglob("*")
+                  if p.is_file() and p.name != "sweep.json.lock")  # the lock is .gitignored
     assert kept == ["DCRM/seed=0/config.json", "DCRM/seed=0/eval.json",
                     "DCRM/seed=0/eval_test.json", "DCRM/seed=0/metrics.jsonl",
                     "sweep.json", "vanilla/seed=0/config.json", "vanilla/seed=0/eval.json",
@@ -65,11 +74,44 @@ def test_archive_keeps_runs_whose_machine_is_gone_and_refuses_other_results(tmp_
     assert archive.archive(second, out) == ["vanilla/seed=1"]
     states = {r["name"]: r["state"] for r in json.loads((out / "sweep.json").read_text())["runs"]}
     assert states == {"vanilla/seed=0": "done", "vanilla/seed=1": "done"}
-    third = make_sweep(tmp_path / "machine3", {"vanilla/seed=1": ev(0.70, 0.2)})
-    with pytest.raises(archive.ArchiveError, match=r"vanilla/seed=1/eval.json"):
+    # Another result under an archived name is refused whole: none of its files is written.
+    third = make_sweep(tmp_path / "machine3", {"vanilla/seed=1": ev(0.55, 0.2)}, metrics="9.0")
+    (third / "vanilla/seed=1/eval_test.json").write_text(json.dumps(ev(0.70, 0.2)))
+    with pytest.raises(archive.ArchiveError, match=r"vanilla/seed=1/eval_test.json"):
         archive.archive(third, out)
-    assert json.loads((out / "vanilla/seed=1/eval.json").read_text())["miou"] == 0.55
+    assert json.loads((out / "vanilla/seed=1/eval_test.json").read_text())["miou"] == 0.55
+    assert "1.0" in (out / "vanilla/seed=1/metrics.jsonl").read_text()  # copied before it
+    # So is another experiment under that name, even with the same scores.
+    fourth = make_sweep(tmp_path / "machine4", {"vanilla/seed=1": ev(0.55, 0.2)},
+                        **{"train.lr": 0.5})
+    with pytest.raises(archive.ArchiveError, match=r"train.lr"):
+        archive.archive(fourth, out)
     assert archive.main([str(tmp_path / "nowhere"), str(out)]) == 2
+    with pytest.raises(archive.ArchiveError, match="another folder"):
+        archive.archive(second, second)
+
+
+def test_workers_archiving_into_one_folder_at_once(tmp_path):
+    sweeps = [make_sweep(tmp_path / f"w{i}", {f"row{i}/seed={s}": ev(0.5 + i / 10, 0.1)
+                                               for s in range(4)}) for i in range(2)]
+    out, errors = tmp_path / "kept", []
+
+    def work(sweep: Path) -> None:
+        try:
+            for _ in range(5):
+                archive.archive(sweep, out)
+        except Exception as e:  # noqa: BLE001  (the test reports any failure below)
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(s,)) for s in sweeps]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    record = json.loads((out / "sweep.json").read_text())
+    assert sorted(r["state"] for r in record["runs"]) == ["done"] * 8
+    assert not list(out.rglob("*.tmp"))
 
 
 def _paired(per_seed: dict[int, float]) -> dict:
@@ -87,8 +129,23 @@ def test_merge_earlier_equals_the_intervals_over_all_seeds():
     assert list(got["per_seed"]) == [0, 1, 2, 3]
     for key in ("mean", "sd", "lo", "hi", "n"):
         assert math.isclose(got[key], want[key])
-    assert merged["earlier_seeds"] == {"DCRM": [1, 2]}
-    assert "seeds 1, 2 from old/paired.json" in stats.to_markdown(merged)
+    assert merged["earlier_seeds"] == {"DCRM": {"old/paired.json": [1, 2]}}
+    assert merged["checked_seeds"] == {"DCRM": {"old/paired.json": [0]}}
+    text = stats.to_markdown(merged)
+    assert "seed(s) 1, 2 from old/paired.json" in text and "seed(s) 0 in both agree" in text
+    # A second file adds its own seeds; each source keeps the seeds it gave.
+    again = stats.merge_earlier(merged, _paired({4: 0.5}), "older.json")
+    assert again["earlier_seeds"] == {"DCRM": {"old/paired.json": [1, 2], "older.json": [4]}}
+    assert again["rows"]["DCRM"]["miou"]["n"] == 5
+    assert "nothing checks" in stats.to_markdown(again)
+
+
+def test_merge_earlier_keeps_to_this_files_metrics():
+    earlier = _paired({1: 0.5})
+    earlier["metrics"].append("Grass")
+    earlier["rows"]["DCRM"]["Grass"] = {"per_seed": {1: 3.0}, **stats.t_interval([3.0])}
+    merged = stats.merge_earlier(_paired({0: 1.0}), earlier, "old.json")
+    assert merged["metrics"] == ["miou"] and list(merged["rows"]["DCRM"]) == ["miou"]
 
 
 def test_merge_earlier_refuses_another_study():
@@ -97,6 +154,9 @@ def test_merge_earlier_refuses_another_study():
     other = {**_paired({1: 0.0}), "baseline": "static"}
     with pytest.raises(ValueError, match="baseline 'static'"):
         stats.merge_earlier(_paired({0: 1.0}), other, "old.json")
+    val = {**_paired({1: 0.0}), "result_file": "eval.json"}
+    with pytest.raises(ValueError, match="eval.json, not of eval_test.json"):
+        stats.merge_earlier({**_paired({0: 1.0}), "result_file": "eval_test.json"}, val, "v.json")
 
 
 def test_stats_cli_with_earlier_pairs(tmp_path):

@@ -355,9 +355,15 @@ def test_archive_follows_each_run_so_a_lost_machine_keeps_them(tmp_path, monkeyp
     assert len(archived) == 4
     assert all((kept / name / "eval_test.json").is_file() for name in archived)
     assert not list(kept.rglob("checkpoints"))
-    # The machine is gone: a bare folder elsewhere finishes the rest into the same archive.
-    fake_evaluations(monkeypatch, tmp_path / "next")
-    assert runner.run_sweep(tiny_sweep(), tmp_path / "next", run_fn=FakeRun(), progress=False,
+    # The machine is gone: a bare folder elsewhere trains only what the archive lacks.
+    calls = fake_evaluations(monkeypatch, tmp_path / "next")
+    listing = runner.run_sweep(tiny_sweep(), tmp_path / "next", run_fn=FakeRun(), dry_run=True,
+                               archive_dir=kept)
+    assert sorted(listing.states.values()).count("archived") == 4
+    rest = FakeRun()
+    assert runner.run_sweep(tiny_sweep(), tmp_path / "next", run_fn=rest, progress=False,
                             eval_splits=["test"], archive_dir=kept).ok
+    assert len(rest.calls) == 4 and len(calls) == 4  # neither retrained nor re-evaluated
     record = json.loads((kept / "sweep.json").read_text())
     assert [r["state"] for r in record["runs"]] == ["done"] * 8
+    assert (kept / "summary_test.md").read_text().count("| done |") == 8  # its own summary

@@ -10,22 +10,27 @@ folder under git, say), so that ``python -m sfs_jax.aggregate OUT`` and
     python -m sfs_jax.studies.archive SWEEP_DIR OUT [--only TEXT]
 
 It adds and never removes: a run already archived stays archived when its sweep folder is gone
-or holds less, so OUT can collect the runs of a study that many machines trained in turn. A run
-archived before and finished again with other results is refused (one line naming the file),
-since two different results under one run name would make its table lie.
+or holds less, so OUT can collect the runs of a study that many machines trained in turn (a sweep
+given ``--archive OUT`` does not retrain a run OUT holds, see :func:`archived_runs`). A run whose
+archived evaluation or experiment differs from the new copy's is refused whole, before any of its
+files is written (one line naming the file), since two results under one run name would make its
+table lie. Several workers may archive into one folder at once: the copy holds a lock on
+``OUT/sweep.json`` and writes every file through a temporary file and a rename.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from pathlib import Path
 from typing import Any
 
+from sfs_jax import config as config_lib
 from sfs_jax import files
+from sfs_jax import run as run_lib
+from sfs_jax.studies import claim
 from sfs_jax.studies.record import RUN_RECORD, run_state
 
 #: The per-run files worth keeping; checkpoints and TensorBoard logs are left where they are.
@@ -45,19 +50,46 @@ def result_files(workdir: Path) -> list[Path]:
     return found
 
 
-def _copy_result(src: Path, dst: Path) -> bool:
-    """Copy one file; True if it was new or changed. A different ``eval*.json`` is an error."""
-    if dst.is_file():
-        if dst.read_bytes() == src.read_bytes():
-            return False
-        if dst.name.startswith("eval"):
-            raise ArchiveError(f"{dst}: already archived with other results than {src}; "
-                               "move the archived run away if the new one should replace it")
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    tmp = dst.with_name(dst.name + ".tmp")
-    shutil.copyfile(src, tmp)
-    tmp.replace(dst)
-    return True
+def archived_runs(out: str | Path) -> set[str]:
+    """The run names ``out`` holds a finished result for (its ``eval.json``)."""
+    out = Path(out)
+    record = files.read_json(out / "sweep.json") or {}
+    return {r["name"] for r in record.get("runs", []) if run_state(out / r["name"]) == "done"}
+
+
+def _conflict(src: Path, dst: Path) -> str | None:
+    """Why ``src`` may not replace the archived ``dst`` (None: it may, or it is new)."""
+    if not dst.is_file() or dst.read_bytes() == src.read_bytes():
+        return None
+    if dst.name.startswith("eval"):
+        return f"{dst}: already archived with other results than {src}"
+    if dst.name == "config.json":
+        try:
+            diff = run_lib.experiment_diff(json.loads(dst.read_text()),
+                                           config_lib.from_json(src.read_text()),
+                                           allow_longer=False)
+        except (KeyError, ValueError) as e:  # not this schema's config: compare as text only
+            diff = [f"cannot compare: {e}"]
+        if diff:
+            return f"{dst}: archived for another experiment than {src} ({'; '.join(diff)})"
+    return None
+
+
+def _copy_run(workdir: Path, dst_dir: Path) -> bool:
+    """Copy one finished run's result files, or none of them; True if any was new or changed."""
+    sources = result_files(workdir)
+    problems = [p for src in sources if (p := _conflict(src, dst_dir / src.name))]
+    if problems:
+        raise ArchiveError("; ".join(problems) + " — move the archived run away if the new one "
+                           "should replace it")
+    changed = False
+    for src in sources:
+        dst = dst_dir / src.name
+        text = src.read_text()
+        if not (dst.is_file() and dst.read_text() == text):
+            files.write_text_atomic(dst, text)
+            changed = True
+    return changed
 
 
 def _merged_record(old: dict[str, Any] | None, new: dict[str, Any], out: Path) -> dict[str, Any]:
@@ -71,27 +103,30 @@ def _merged_record(old: dict[str, Any] | None, new: dict[str, Any], out: Path) -
             "runs": list(runs.values())}
 
 
-def archive(sweep_dir: str | Path, out: str | Path, only: str = "") -> list[str]:
-    """Copy every finished run of ``sweep_dir`` (whose name contains ``only``) into ``out``;
-    return the names of the runs whose files were new or changed."""
+def archive(sweep_dir: str | Path, out: str | Path, only: str = "",
+            names: Collection[str] | None = None) -> list[str]:
+    """Copy every finished run of ``sweep_dir`` whose name contains ``only`` (and is one of
+    ``names``, when given) into ``out``; return the names of the runs new or changed there."""
     sweep_dir, out = Path(sweep_dir), Path(out)
+    if sweep_dir.resolve() == out.resolve():
+        raise ArchiveError(f"{out}: the archive must be another folder than the sweep's")
     record = files.read_json(sweep_dir / "sweep.json")
     if record is None:
         raise FileNotFoundError(f"{sweep_dir / 'sweep.json'}: not a sweep folder")
     changed = []
-    for entry in record.get("runs", []):
-        name = entry["name"]
-        workdir = sweep_dir / name
-        if only not in name or run_state(workdir) != "done":
-            continue
-        copied = [_copy_result(src, out / name / src.name) for src in result_files(workdir)]
-        if any(copied):
-            changed.append(name)
-    previous = files.read_json(out / "sweep.json")
-    files.write_json_atomic(out / "sweep.json", _merged_record(previous, record, out))
+    with claim.locked_file(out / "sweep.json"):
+        for entry in record.get("runs", []):
+            name = entry["name"]
+            if only not in name or (names is not None and name not in names):
+                continue
+            if run_state(sweep_dir / name) == "done" and _copy_run(sweep_dir / name, out / name):
+                changed.append(name)
+        previous = files.read_json(out / "sweep.json")
+        files.write_json_atomic(out / "sweep.json", _merged_record(previous, record, out))
     return changed
 
 
+@files.one_line_errors
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sfs_jax.studies.archive",
                                 description=__doc__.split("\n\n")[0])
@@ -101,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         changed = archive(args.sweep_dir, args.out, args.only)
-    except (ArchiveError, FileNotFoundError) as e:
+    except (ArchiveError, FileNotFoundError, json.JSONDecodeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     held = json.loads((Path(args.out) / "sweep.json").read_text())["runs"]

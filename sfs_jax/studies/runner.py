@@ -109,9 +109,12 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     (once: a run that has the file is not re-evaluated), summarised into ``summary_<split>.*``.
     Runs finished earlier are evaluated before the first run trains, a run trained here as soon as
     it finishes, and runs other workers finished meanwhile after the last: a sweep killed at any
-    point keeps every evaluation it made. With ``archive_dir`` each run's small files are copied
-    there (:mod:`.archive`) as soon as it and its extra splits are done, and every finished run's
-    after the last, so a sweep whose machine goes away keeps what it finished.
+    point keeps every evaluation it made. With ``archive_dir`` (:mod:`.archive`) the runs it
+    holds count as finished (state ``archived``: not retrained, not re-evaluated), every finished
+    run's small files are copied there before the first run trains, each run's as soon as it and
+    its extra splits are done, and all of them again after the last, with the archive's own
+    summaries; so a sweep whose machine goes away keeps what it finished, and the next machine
+    goes on from there. An archive that refuses a copy is reported like a failed evaluation.
 
     ``only`` / ``index`` / ``shard`` pick runs (:func:`select_runs`). Several workers may run the
     same sweep folder at once: each run is trained only under its claim (:mod:`.claim`); a run
@@ -129,6 +132,10 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
         raise SweepError(f"{sweep_dir} holds runs made with a different config: "
                          f"{', '.join(mismatched)}; use another --workdir")
     states = {r.name: run_state(sweep_dir / r.name) for r in runs}
+    if archive_dir is not None:  # finished on an earlier machine: neither retrained nor evaluated
+        kept = archive.archived_runs(archive_dir)
+        states.update({r.name: "archived" for r in runs
+                       if r.name in kept and states[r.name] != "done"})
     if dry_run:
         return SweepResult(sweep_dir, runs, states, ran=[], failed=[], selected=selected)
 
@@ -139,10 +146,11 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     record.save()
     if run_fn is None:
         run_fn = run_in_subprocess if use_subprocess else _default_run_fn()
-    todo = [r for r in selected if states[r.name] != "done"]
+    eval_failed = _archive(sweep_dir, archive_dir)
+    todo = [r for r in selected if states[r.name] not in ("done", "archived")]
     ran, failed = [], []
     evaluated: set[str] = set()  # runs whose extra splits this worker has tried
-    eval_failed = _evaluate_finished(sweep_dir, [r for r in selected if states[r.name] == "done"],
+    eval_failed += _evaluate_finished(sweep_dir, [r for r in selected if states[r.name] == "done"],
                                      eval_splits, evaluated, progress)
     from tqdm import tqdm
 
@@ -166,18 +174,18 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
                         else:  # now, so a sweep killed later keeps this run's extra splits
                             eval_failed += evaluate_splits(sweep_dir, run, eval_splits)
                             evaluated.add(run.name)
-                            if archive_dir is not None:
-                                archive.archive(sweep_dir, archive_dir, only=run.name)
+                            eval_failed += _archive(sweep_dir, archive_dir, [run.name])
                     states[run.name] = run_state(workdir)
             bar.update(1)
     finally:
         bar.close()
     eval_failed += _evaluate_finished(sweep_dir, [r for r in selected if states[r.name] == "done"],
                                       eval_splits, evaluated, progress)
-    if archive_dir is not None:
-        archive.archive(sweep_dir, archive_dir)
+    eval_failed += _archive(sweep_dir, archive_dir)
     if aggregate:
         _aggregate(sweep_dir, eval_splits)
+        if archive_dir is not None:
+            _aggregate(Path(archive_dir), eval_splits)
     return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed,
                        selected=selected)
 
@@ -249,6 +257,18 @@ def _train_one(record: SweepRecord, run: RunSpec, config: ml_collections.ConfigD
         return None
     finally:
         _release_memory()
+
+
+def _archive(sweep_dir: Path, archive_dir: str | Path | None,
+             names: Sequence[str] | None = None) -> list[str]:
+    """Copy finished runs into ``archive_dir`` (all, or ``names``); what it refused, as lines."""
+    if archive_dir is None:
+        return []
+    try:
+        archive.archive(sweep_dir, archive_dir, names=names)
+    except (archive.ArchiveError, OSError) as e:
+        return [f"archive {archive_dir}: {e}"]
+    return []
 
 
 def _aggregate(sweep_dir: Path, eval_splits: Sequence[str]) -> None:

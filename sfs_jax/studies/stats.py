@@ -12,8 +12,9 @@ JSON last; a second baseline needs its own ``--name``, or it overwrites the firs
 
 ``--earlier PAIRED.json`` (repeatable) adds the per-seed differences of an earlier ``paired.json``
 for seeds whose run folders are gone (a machine that went with its scratch disk): the intervals
-are then over the union of seeds, and ``earlier_seeds`` names the seeds taken from files. A seed
-both sources hold must have the same difference, which checks that the two describe one study.
+are then over the union of seeds, and ``earlier_seeds`` names the seeds taken from each file. A
+seed both sources hold must have the same difference (``checked_seeds``): only such a seed checks
+that the two describe one study, so keep one run's files where both can see them.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import numpy as np
 
 from sfs_jax import files, viz
 from sfs_jax.metrics import metric_value
-from sfs_jax.studies.aggregate import RunResult, load_results
+from sfs_jax.studies.aggregate import RunResult, load_results, result_file
 from sfs_jax.studies.confusion import NONTRAV, TRAV
 
 #: Default metrics: mIoU, both curbs' IoU, and how often each curb is taken for the other.
@@ -90,16 +91,24 @@ def paired_differences(rows: Mapping[str, Mapping[int, Mapping[str, Any]]], base
 
 def merge_earlier(paired: Mapping[str, Any], earlier: Mapping[str, Any], source: str = "earlier"
                   ) -> dict[str, Any]:
-    """``paired`` with the per-seed differences of ``earlier`` (same baseline) added for the seeds
-    it lacks, intervals recomputed; rows or metrics only ``earlier`` holds are kept as they were.
-    A seed in both with differences further apart than 1e-6 points raises, naming ``source``."""
+    """``paired`` with the per-seed differences of ``earlier`` added for the seeds it lacks, over
+    ``paired``'s metrics, intervals recomputed; a row only ``earlier`` holds is added.
+
+    Refused (``ValueError`` naming ``source``): another baseline, another split (``result_file``,
+    where both files name theirs), or a seed in both whose differences are further apart than
+    1e-6 points. Seeds in both are what checks that the two describe one study;
+    ``checked_seeds`` lists them per row and source, ``earlier_seeds`` the seeds taken from
+    each source."""
     if earlier.get("baseline") != paired["baseline"]:
         raise ValueError(f"{source}: baseline '{earlier.get('baseline')}', not "
                          f"'{paired['baseline']}'")
-    metrics = list(paired["metrics"]) + [m for m in earlier.get("metrics", [])
-                                         if m not in paired["metrics"]]
+    theirs, ours = earlier.get("result_file"), paired.get("result_file")
+    if theirs and ours and theirs != ours:
+        raise ValueError(f"{source}: differences of {theirs}, not of {ours}")
+    metrics = list(paired["metrics"])
     rows: dict[str, Any] = {}
-    taken: dict[str, list[int]] = {}
+    taken: dict[str, set[int]] = {}
+    checked: dict[str, set[int]] = {}
     for label in list(paired["rows"]) + [r for r in earlier["rows"] if r not in paired["rows"]]:
         now, old = paired["rows"].get(label, {}), earlier["rows"].get(label, {})
         rows[label] = {}
@@ -109,17 +118,23 @@ def merge_earlier(paired: Mapping[str, Any], earlier: Mapping[str, Any], source:
                 s = int(s)
                 if s not in seeds:
                     seeds[s] = float(d)
-                    taken.setdefault(label, []).append(s)
+                    taken.setdefault(label, set()).add(s)
                 elif abs(seeds[s] - float(d)) > 1e-6:
                     raise ValueError(f"{source}: row '{label}', {m}, seed {s}: {float(d):+.6f} "
                                      f"there, {seeds[s]:+.6f} here; not the same study")
+                else:
+                    checked.setdefault(label, set()).add(s)
             ordered = dict(sorted(seeds.items()))
             rows[label][m] = {"per_seed": ordered, **t_interval(list(ordered.values()))}
-    earlier_seeds = {label: sorted(set(s)) for label, s in taken.items()}
-    merged = {**paired, "metrics": metrics, "rows": rows}
-    merged["earlier_seeds"] = {**paired.get("earlier_seeds", {}), **earlier_seeds}
-    merged["earlier"] = [*paired.get("earlier", []), source]
-    return merged
+
+    def add(field: str, found: dict[str, set[int]]) -> dict[str, Any]:
+        out = {label: dict(by) for label, by in paired.get(field, {}).items()}
+        for label, seeds in found.items():
+            out.setdefault(label, {})[source] = sorted(seeds)
+        return out
+
+    return {**paired, "rows": rows, "earlier_seeds": add("earlier_seeds", taken),
+            "checked_seeds": add("checked_seeds", checked)}
 
 
 def to_markdown(paired: Mapping[str, Any]) -> str:
@@ -137,9 +152,13 @@ def to_markdown(paired: Mapping[str, Any]) -> str:
             else:
                 cells.append(f"{s['mean']:+.2f} [{s['lo']:+.2f}, {s['hi']:+.2f}] (n={s['n']})")
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    for label, seeds in paired.get("earlier_seeds", {}).items():
-        lines.append(f"\n{label}: seeds {', '.join(map(str, seeds))} from "
-                     f"{', '.join(paired.get('earlier', []))} (their run folders are gone).")
+    for label, by_source in paired.get("earlier_seeds", {}).items():
+        for source, seeds in by_source.items():
+            same = paired.get("checked_seeds", {}).get(label, {}).get(source, [])
+            check = (f"seed(s) {', '.join(map(str, same))} in both agree" if same else
+                     "no seed in both, so nothing checks that it is the same study")
+            lines.append(f"\n{label}: seed(s) {', '.join(map(str, seeds))} from {source} "
+                         f"(not among this folder's finished runs); {check}.")
     return "\n".join(lines) + "\n"
 
 
@@ -187,7 +206,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.baseline_eval:
         fixed = json.loads(Path(args.baseline_eval).read_text())
         rows[args.baseline] = {s: fixed for seeds in rows.values() for s in seeds}
-    paired = paired_differences(rows, args.baseline, args.metrics)
+    paired = {**paired_differences(rows, args.baseline, args.metrics),
+              "result_file": result_file(args.split)}
     for path in args.earlier:
         earlier = files.read_json(path)
         if earlier is None:

@@ -117,10 +117,11 @@ def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
         for i, run in enumerate(selected):
             print(f"[{i:3d}] {result.states[run.name]:8s} {run.name}  "
                   f"{json.dumps(run.overrides)}")
-        print(f"{len(selected)} runs ({sum(result.states[r.name] == 'done' for r in selected)} "
+        finished = sum(result.states[r.name] in ("done", "archived") for r in selected)
+        print(f"{len(selected)} runs ({finished} "
               f"done) in {sweep_dir}; all {len(result.runs)} configs are valid")
         return 0
-    done = sum(s == "done" for s in result.states.values())
+    done = sum(s in ("done", "archived") for s in result.states.values())
     print(f"{sweep.name}: {done}/{len(result.runs)} runs done, {len(result.failed)} failed "
           f"this time; summary in {sweep_dir / 'summary.md'}")
     for name in result.failed:
