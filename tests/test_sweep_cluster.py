@@ -92,6 +92,12 @@ def test_two_workers_train_every_run_once_and_aggregate_alike(sweep_file, tmp_pa
     # The last worker to finish wrote the summary over every run; rewrite it once all are done.
     assert sweep_cli.main([str(sweep_file), "--workdir", str(together), "--aggregate-only"]) == 0
     assert (together / "summary.csv").read_text() == (alone / "summary.csv").read_text()
+    # The aggregation job with --archive keeps the results and summarises the archive alike.
+    kept = tmp_path / "kept"
+    assert sweep_cli.main([str(sweep_file), "--workdir", str(together), "--aggregate-only",
+                           "--archive", str(kept)]) == 0
+    assert len(list(kept.glob("*/seed=*/eval.json"))) == 6
+    assert (kept / "summary.csv").read_text() == (alone / "summary.csv").read_text()
 
 
 def test_a_killed_workers_run_is_resumed_by_the_next(sweep_file, tmp_path):
@@ -131,7 +137,7 @@ def test_emit_slurm_writes_an_array_and_a_dependent_aggregation(sweep_file, tmp_
     assert sweep_cli.main([str(sweep_file), "--workdir", str(out), "--emit-slurm", str(scripts),
                            "--set", "train.steps=50000", "--eval-split", "test",
                            "--slurm-gpus", "2", "--slurm-max-parallel", "4",
-                           "--slurm-partition", "gpu"]) == 0
+                           "--slurm-partition", "gpu", "--archive", str(tmp_path / "kept")]) == 0
     assert "array of 6 tasks" in capsys.readouterr().out
     train = (scripts / "train.sbatch").read_text()
     assert "#SBATCH --array=0-5%4" in train and "#SBATCH --gres=gpu:2" in train
@@ -141,6 +147,7 @@ def test_emit_slurm_writes_an_array_and_a_dependent_aggregation(sweep_file, tmp_
     assert "--eval-split test" in train
     agg = (scripts / "aggregate.sbatch").read_text()
     assert "--aggregate-only" in agg and "--eval-split test" in agg and "--gres" not in agg
+    assert f"--archive {tmp_path / 'kept'}" in train and f"--archive {tmp_path / 'kept'}" in agg
     submit = (scripts / "submit.sh").read_text()
     assert "sbatch --parsable train.sbatch" in submit
     assert "--dependency=afterany:" in submit and "aggregate.sbatch" in submit

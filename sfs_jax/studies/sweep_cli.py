@@ -11,7 +11,7 @@ from pathlib import Path
 
 from sfs_jax import files
 from sfs_jax.studies import aggregate as aggregate_lib
-from sfs_jax.studies import slurm
+from sfs_jax.studies import archive, slurm
 from sfs_jax.studies import spec as spec_lib
 from sfs_jax.studies.naming import safe_name
 from sfs_jax.studies.runner import RunFn, run_sweep, use_compilation_cache
@@ -96,10 +96,15 @@ def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
                      else Path("workdirs") / "sweeps" / safe_name(sweep.name))
         if not (args.dry_run or args.aggregate_only or args.emit_slurm):
             use_compilation_cache(sweep_dir)
-        if args.aggregate_only:
-            for split in (None, *args.eval_splits):
-                aggregate_lib.aggregate(sweep_dir, split=split)
-                print(f"wrote {sweep_dir / (f'summary_{split}.md' if split else 'summary.md')}")
+        if args.aggregate_only:  # with --archive (the Slurm aggregation job), the archive too
+            folders = [sweep_dir]
+            if args.archive:
+                archive.archive(sweep_dir, args.archive)
+                folders.append(Path(args.archive))
+            for folder in folders:
+                for split in (None, *args.eval_splits):
+                    aggregate_lib.aggregate(folder, split=split)
+                    print(f"wrote {folder / (f'summary_{split}.md' if split else 'summary.md')}")
             return 0
         listing_only = args.dry_run or bool(args.emit_slurm)
         result = run_sweep(sweep, sweep_dir, set_overrides=args.set, only=args.only,
