@@ -57,17 +57,15 @@ def archived_runs(out: str | Path) -> set[str]:
     return {r["name"] for r in record.get("runs", []) if run_state(out / r["name"]) == "done"}
 
 
-def _conflict(src: Path, dst: Path) -> str | None:
-    """Why ``src`` may not replace the archived ``dst`` (None: it may, or it is new)."""
-    if not dst.is_file() or dst.read_bytes() == src.read_bytes():
-        return None
+def _conflict(src: Path, dst: Path, old: str, text: str) -> str | None:
+    """Why ``src`` (content ``text``) may not replace the archived ``dst`` (content ``old``);
+    None: it may."""
     if dst.name.startswith("eval"):
         return f"{dst}: already archived with other results than {src}"
     if dst.name == "config.json":
         try:
-            diff = run_lib.experiment_diff(json.loads(dst.read_text()),
-                                           config_lib.from_json(src.read_text()),
-                                           allow_longer=False)
+            diff = run_lib.experiment_diff(json.loads(old),
+                                           config_lib.from_json(text), allow_longer=False)
         except (KeyError, ValueError) as e:  # not this schema's config: compare as text only
             diff = [f"cannot compare: {e}"]
         if diff:
@@ -77,19 +75,20 @@ def _conflict(src: Path, dst: Path) -> str | None:
 
 def _copy_run(workdir: Path, dst_dir: Path) -> bool:
     """Copy one finished run's result files, or none of them; True if any was new or changed."""
-    sources = result_files(workdir)
-    problems = [p for src in sources if (p := _conflict(src, dst_dir / src.name))]
+    pending, problems = [], []  # files new or changed here; archived files they would contradict
+    for src in result_files(workdir):
+        dst, text = dst_dir / src.name, src.read_text()
+        old = dst.read_text() if dst.is_file() else None
+        if old != text:
+            pending.append((dst, text))
+            if old is not None and (problem := _conflict(src, dst, old, text)):
+                problems.append(problem)
     if problems:
         raise ArchiveError("; ".join(problems) + " — move the archived run away if the new one "
                            "should replace it")
-    changed = False
-    for src in sources:
-        dst = dst_dir / src.name
-        text = src.read_text()
-        if not (dst.is_file() and dst.read_text() == text):
-            files.write_text_atomic(dst, text)
-            changed = True
-    return changed
+    for dst, text in pending:
+        files.write_text_atomic(dst, text)
+    return bool(pending)
 
 
 def _merged_record(old: dict[str, Any] | None, new: dict[str, Any], out: Path) -> dict[str, Any]:

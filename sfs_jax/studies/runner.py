@@ -31,6 +31,8 @@ from sfs_jax.studies.spec import (
 )
 
 RunFn = Callable[[ml_collections.ConfigDict, Path], Any]
+#: Run states that count as finished: trained here (``done``) or held by the archive.
+FINISHED = ("done", "archived")
 
 
 def _default_run_fn() -> RunFn:
@@ -147,11 +149,11 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     if run_fn is None:
         run_fn = run_in_subprocess if use_subprocess else _default_run_fn()
     eval_failed = _archive(sweep_dir, archive_dir)
-    todo = [r for r in selected if states[r.name] not in ("done", "archived")]
+    todo = [r for r in selected if states[r.name] not in FINISHED]
     ran, failed = [], []
     evaluated: set[str] = set()  # runs whose extra splits this worker has tried
     eval_failed += _evaluate_finished(sweep_dir, [r for r in selected if states[r.name] == "done"],
-                                     eval_splits, evaluated, progress)
+                                      eval_splits, evaluated, progress)
     from tqdm import tqdm
 
     bar = tqdm(total=len(selected), initial=len(selected) - len(todo), desc=sweep.name,

@@ -14,7 +14,7 @@ from sfs_jax.studies import aggregate as aggregate_lib
 from sfs_jax.studies import archive, slurm
 from sfs_jax.studies import spec as spec_lib
 from sfs_jax.studies.naming import safe_name
-from sfs_jax.studies.runner import RunFn, run_sweep, use_compilation_cache
+from sfs_jax.studies.runner import FINISHED, RunFn, run_sweep, use_compilation_cache
 from sfs_jax.studies.spec import SweepError, load_sweep
 
 
@@ -122,11 +122,11 @@ def main(argv: Sequence[str] | None = None, run_fn: RunFn | None = None) -> int:
         for i, run in enumerate(selected):
             print(f"[{i:3d}] {result.states[run.name]:8s} {run.name}  "
                   f"{json.dumps(run.overrides)}")
-        finished = sum(result.states[r.name] in ("done", "archived") for r in selected)
+        finished = sum(result.states[r.name] in FINISHED for r in selected)
         print(f"{len(selected)} runs ({finished} "
               f"done) in {sweep_dir}; all {len(result.runs)} configs are valid")
         return 0
-    done = sum(s in ("done", "archived") for s in result.states.values())
+    done = sum(s in FINISHED for s in result.states.values())
     print(f"{sweep.name}: {done}/{len(result.runs)} runs done, {len(result.failed)} failed "
           f"this time; summary in {sweep_dir / 'summary.md'}")
     for name in result.failed:
