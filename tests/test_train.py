@@ -194,3 +194,19 @@ def test_cli_rejects_unknown_key(tmp_path):
                           timeout=300, env=dict(os.environ, JAX_PLATFORMS="cpu"))
     assert proc.returncode != 0
     assert "train.stepz" in proc.stderr + proc.stdout
+
+
+def test_best_checkpoint_is_an_evaluated_one(tmp_path):
+    """Checkpoints every step, validation every second step: the steps saved between two
+    validations carry no mIoU, so only a validated checkpoint can be "best"."""
+    config = mechanics_config(**{"train.checkpoint_every": 1, "train.eval_every": 2,
+                                 "train.keep": 4})
+    train.run(config, tmp_path)
+    ck = checkpoint_lib.Checkpointer(tmp_path / "checkpoints")
+    assert ck.all_steps() == [1, 2, 3, 4]
+    target = run_lib.build_run(config, abstract=True).state
+    infos = {s: ck.restore(s, target)[2] for s in ck.all_steps()}
+    assert infos[1]["miou"] is None and infos[3]["miou"] is None, infos
+    assert isinstance(infos[2]["miou"], float) and isinstance(infos[4]["miou"], float)
+    assert ck.best_step() in (2, 4)
+    assert infos[ck.best_step()]["miou"] == max(infos[2]["miou"], infos[4]["miou"])

@@ -82,6 +82,7 @@ class _Group:
     is_main: bool
     best: list[float]
     last_val: list[float | None]
+    val_step: int | None = None  # the step the values in last_val were measured at
     writers: list[Any] = dataclasses.field(default_factory=list)
     loaders: list[Any] = dataclasses.field(default_factory=list)
     # Seconds of training behind the newest state: earlier attempts' (from the checkpoint) plus
@@ -200,6 +201,9 @@ def _validate(group: _Group, r: run_lib.Run, state: Any, done: int, bar: Any) ->
         value = float(summary["miou"])
         group.last_val[i] = value
         group.best[i] = max(group.best[i], value)
+    group.val_step = done
+    for i, summary in enumerate(summaries):
+        value = float(summary["miou"])
         if group.is_main:
             files.append_jsonl(group.workdirs[i] / "metrics.jsonl",
                                {"step": done, "val_miou": value,
@@ -210,12 +214,16 @@ def _validate(group: _Group, r: run_lib.Run, state: Any, done: int, bar: Any) ->
 
 
 def _save(group: _Group, r: run_lib.Run, state: Any, done: int) -> None:
+    """Save every seed's checkpoint ``done``. Only a checkpoint validated at its own step carries
+    an mIoU (and so competes for "best"): an earlier step's value would let an unevaluated
+    checkpoint tie the evaluated one."""
     host_state = r.engine.get_state(state)
+    evaluated = group.val_step == done
     for i, (ck, loader) in enumerate(zip(group.ckpts, group.loaders, strict=True)):
-        last = group.last_val[i]
         ck.save(done, seeds_lib.unstack_tree(host_state, i) if group.vmapped else host_state,
                 loader_state=loader.get_state(),
-                metrics={"miou": last if last is not None else -1.0, "best_miou": group.best[i],
+                metrics={"miou": group.last_val[i] if evaluated else None,
+                         "best_miou": group.best[i],
                          "train_seconds": group.seconds_trained()})
 
 
