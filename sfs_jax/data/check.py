@@ -16,13 +16,8 @@ from typing import Any
 import numpy as np
 
 from sfs_jax.classes import IGNORE, ClassTable
-from sfs_jax.data.sources import (
-    DatasetError,
-    FolderSource,
-    camvid_pairs,
-    check_root,
-    folder_pairs,
-)
+from sfs_jax.data.sources import DatasetError, MaskDecoder, check_root
+from sfs_jax.data.verify import inspect_pairs, split_pairs
 
 
 @dataclass
@@ -60,24 +55,6 @@ class Report:
         return "\n".join(lines)
 
 
-def _pairs(data_config: Any, split: str) -> tuple[list, list[str], str, Any]:
-    """``(pairs, problems, mask_format, id_map)`` of a folder or CamVid split."""
-    from sfs_jax.data import class_table, split_name
-    from sfs_jax.data.sources import camvid_id_map, parse_id_map
-
-    kind, name, root = data_config.source, split_name(data_config, split), data_config.root
-    if kind == "camvid":
-        pairs, problems = camvid_pairs(root, name)
-        return pairs, problems, "index", camvid_id_map()
-    if kind == "folder":
-        pairs, problems = folder_pairs(
-            root, name, image_dir=data_config.image_dir, mask_dir=data_config.mask_dir,
-            list_file=data_config.list_file, mask_suffix=data_config.mask_suffix)
-        id_map = parse_id_map(data_config.id_map, len(class_table(data_config)))
-        return pairs, problems, data_config.mask_format, id_map
-    raise ValueError(f"data.source must be synthetic|folder|camvid, got '{kind}'")
-
-
 def split_missing(data_config: Any, split: str) -> str:
     """Why a folder/CamVid split is absent as a whole (no split folder or list file), else ''."""
     from sfs_jax.data import split_name
@@ -100,40 +77,51 @@ def split_missing(data_config: Any, split: str) -> str:
 
 
 def scan(data_config: Any, split: str, limit: int = 0) -> Report:
-    """Read every item of ``split`` (the first ``limit`` when > 0) and collect the problems."""
+    """Read every item of ``split`` (the first ``limit`` when > 0) and collect the problems.
+
+    Folder and CamVid splits go through :func:`sfs_jax.data.verify.inspect_pairs` (every image's
+    header and end, every mask in full, on a thread pool): the pre-flight's own check.
+    """
     from sfs_jax.data import build_source, class_table
 
     kind = data_config.source
     table = class_table(data_config)
     report = Report(kind, split, table, pixels=np.zeros(len(table) + 1, np.int64))
-    if kind not in ("folder", "camvid"):  # sources that read no files (synthetic scenes)
-        source = build_source(data_config, split)
-    else:
+    if kind in ("folder", "camvid"):
         try:
-            pairs, problems, fmt, id_map = _pairs(data_config, split)
+            pairs, problems, fmt, id_map = split_pairs(data_config, split)
         except ValueError as e:
             report.problems.append(str(e))
             return report
         report.problems += problems
-        if not pairs:
-            return report
-        source = FolderSource(pairs, table, mask_format=fmt, id_map=id_map,
-                              name=f"{kind}/{split}")
+        decode = MaskDecoder(table, fmt, id_map)
+        for r in inspect_pairs(pairs[:limit] if limit > 0 else pairs, decode):
+            _add(report, r.problem, r.size, r.counts)
+        return report
+    source = build_source(data_config, split)  # sources that read no files (synthetic scenes)
     # An unbounded source (the synthetic stream) is sampled: its first 64 items unless told.
     total = len(source) if not getattr(source, "unbounded", False) else (limit or 64)
-    n = total if limit <= 0 else min(limit, total)
-    for i in range(n):
+    for i in range(total if limit <= 0 else min(limit, total)):
         try:
             item = source[i]
         except DatasetError as e:
-            report.problems.append(str(e))
+            _add(report, str(e), None, None)
             continue
-        report.num_items += 1
-        report.sizes[item["image"].shape[:2]] += 1
-        counts = np.bincount(item["label"].ravel(), minlength=256)
-        report.pixels[: len(table)] += counts[: len(table)]
-        report.pixels[-1] += counts[IGNORE]
+        _add(report, "", item["image"].shape[:2], np.bincount(item["label"].ravel(),
+                                                                minlength=256))
     return report
+
+
+def _add(report: Report, problem: str, size: Any, counts: np.ndarray | None) -> None:
+    """One item's findings into ``report``."""
+    if problem:
+        report.problems.append(problem)
+        return
+    report.num_items += 1
+    report.sizes[tuple(size)] += 1
+    n = len(report.table)
+    report.pixels[:n] += counts[:n]
+    report.pixels[-1] += counts[IGNORE]
 
 
 def check_splits(data_config: Any, splits: Sequence[str], required: Sequence[str],

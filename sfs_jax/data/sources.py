@@ -300,7 +300,7 @@ class MaskDecoder:
                 bad = np.unique(ids[(ids < 0) | (ids > 255)])
                 raise DatasetError(_bad_ids_message(path, bad, self.num_classes), path)
             ids = ids.astype(np.uint8)
-        counts = np.bincount(ids.ravel(), minlength=256)
+        counts = value_counts(ids)
         counts[: self.num_classes] = 0
         counts[IGNORE] = 0
         if counts.any():
@@ -327,6 +327,15 @@ class MaskDecoder:
             raise DatasetError(f"mask {path}: colour(s) {shown}{more} (RGB) not in the class "
                                f"table", path)
         return label
+
+
+def value_counts(label: np.ndarray) -> np.ndarray:
+    """Pixels per value 0..255 of a uint8 map (int64 [256]); OpenCV's histogram is about twice
+    as fast as ``np.bincount`` and exact while no bin can pass float32's 2**24."""
+    label = np.ascontiguousarray(label, np.uint8)
+    if label.ndim == 2 and 0 < label.size < 2 ** 24:
+        return cv2.calcHist([label], [0], None, [256], [0, 256]).ravel().astype(np.int64)
+    return np.bincount(label.ravel(), minlength=256)
 
 
 def _bad_ids_message(path: str | Path, bad: np.ndarray, num_classes: int) -> str:
