@@ -9,6 +9,7 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -16,15 +17,38 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-IGNORE_COLOR = (0, 0, 0)
+IGNORE_COLOR = (0, 0, 0)  # the colour of ignored pixels unless a class uses one near it
+# Neutral colours tried in turn for ignored pixels: the first far from every class colour wins.
+_IGNORE_CANDIDATES = ((0, 0, 0), (64, 64, 64), (255, 255, 255), (128, 128, 128), (255, 0, 255),
+                      (0, 255, 255), (96, 0, 48), (0, 48, 96))
+_DISTINCT = 60.0  # RGB distance below which two swatches read as one colour
 
 
-def colorize(label: np.ndarray, colors: np.ndarray, ignore: int = 255) -> np.ndarray:
-    """Class ids (H×W) → RGB uint8 image using the class table's colours; ignore → black."""
+def ignore_color(colors: np.ndarray, preferred: Sequence[int] | None = None
+                 ) -> tuple[int, int, int]:
+    """The colour drawn for ignored pixels: ``preferred`` (a table's ``ignore_color``) or the
+    first neutral colour that no class colour is near, so an ignored pixel never reads as a
+    class (the SFS table's class 0 is black, so its ignored pixels are dark grey)."""
+    colors = np.asarray(colors, np.float64).reshape(-1, 3)
+
+    def gap(c: Sequence[int]) -> float:
+        return float(np.min(np.linalg.norm(colors - np.asarray(c, np.float64), axis=1),
+                            initial=np.inf))
+
+    if preferred is not None and gap(preferred) >= _DISTINCT:
+        return tuple(int(v) for v in preferred)
+    best = max(_IGNORE_CANDIDATES, key=gap)
+    return next((c for c in _IGNORE_CANDIDATES if gap(c) >= _DISTINCT), best)
+
+
+def colorize(label: np.ndarray, colors: np.ndarray, ignore: int = 255,
+             ignore_rgb: Sequence[int] | None = None) -> np.ndarray:
+    """Class ids (H×W) → RGB uint8 image using the class table's colours; ignored pixels get
+    ``ignore_rgb`` (default :func:`ignore_color`), ids outside the table black."""
     label = np.asarray(label)
     palette = np.zeros((256, 3), np.uint8)
     palette[: len(colors)] = np.asarray(colors, np.uint8)
-    palette[ignore] = IGNORE_COLOR
+    palette[ignore] = ignore_color(colors) if ignore_rgb is None else ignore_rgb
     return palette[label.astype(np.uint8)]
 
 
@@ -114,15 +138,17 @@ def plot_class_iou(iou: Mapping[str, float | None], out_path: str | Path,
     return save_figure(fig, out_path, dpi=110)
 
 
-def class_legend(fig: plt.Figure, names: Sequence[str], colors: np.ndarray,
-                 ncol: int = 4) -> None:
-    """A legend below the panels: one colour patch and ``id name`` per class."""
+def class_legend(fig: plt.Figure, names: Sequence[str], colors: np.ndarray, ncol: int = 4,
+                 ignore_present: bool = False) -> None:
+    """A legend below the panels: one colour patch and ``id name`` per class, and the ignore
+    swatch (in :func:`ignore_color`) only when ignored pixels are shown."""
     from matplotlib.patches import Patch
 
     handles = [Patch(facecolor=np.asarray(c) / 255.0, edgecolor="0.4", label=f"{i} {n}")
                for i, (n, c) in enumerate(zip(names, colors, strict=False))]
-    handles.append(Patch(facecolor=np.array(IGNORE_COLOR) / 255.0, edgecolor="0.4",
-                         label="ignore (255)"))
+    if ignore_present:
+        handles.append(Patch(facecolor=np.array(ignore_color(colors)) / 255.0, edgecolor="0.4",
+                             label="ignore (255)"))
     fig.legend(handles=handles, loc="lower center", ncol=min(ncol, len(handles)), fontsize=8,
                frameon=False)
 
@@ -135,7 +161,8 @@ def plot_prediction_grid(images: Sequence[np.ndarray], labels: Sequence[np.ndarr
     """Rows of image | ground truth | prediction, each row titled with its file ``names``, and a
     legend of the classes' colours and ``class_names`` below."""
     n = len(images)
-    legend_rows = 0 if class_names is None else math.ceil((len(class_names) + 1) / 4)
+    ignored = any(bool((np.asarray(a) == ignore).any()) for a in [*labels, *predictions])
+    legend_rows = 0 if class_names is None else math.ceil((len(class_names) + ignored) / 4)
     legend_in = 0.25 * legend_rows + 0.2 * bool(legend_rows)
     height = 2.6 * n + legend_in
     fig, axes = plt.subplots(n, 3, figsize=(9, height), squeeze=False)
@@ -152,46 +179,56 @@ def plot_prediction_grid(images: Sequence[np.ndarray], labels: Sequence[np.ndarr
             axes[i, 0].text(0, -0.04, str(names[i]), transform=axes[i, 0].transAxes,
                             fontsize=8, va="top", ha="left")
     if class_names is not None:
-        class_legend(fig, class_names, colors)
+        class_legend(fig, class_names, colors, ignore_present=ignored)
         fig.tight_layout(rect=(0, legend_in / height, 1, 1))
     return save_figure(fig, out_path, dpi=100, layout=class_names is None)
 
 
 def legend_strip(ids: np.ndarray, names: Sequence[str], colors: np.ndarray, width: int,
-                 ignore: int = 255) -> np.ndarray:
-    """An RGB uint8 strip ``width`` wide listing the classes present in ``ids`` (colour box, name,
-    share of the frame), to put under an overlay."""
+                 ignore: int = 255, *, every: bool = False, ignore_name: str | None = None,
+                 ignore_rgb: Sequence[int] | None = None) -> np.ndarray:
+    """An RGB uint8 strip ``width`` wide listing the classes present in ``ids`` (``every``: all
+    of them, in table order), each as colour box, name and share of the frame, to put under a
+    picture. With ``ignore_name``, pixels of value ``ignore`` get an entry too when present."""
     import cv2
 
-    counts = np.bincount(np.asarray(ids).ravel(), minlength=256)[: len(names)]
-    present = [int(c) for c in np.argsort(-counts) if counts[c] > 0]
-    total = max(int(counts.sum()), 1)
+    counts = np.bincount(np.asarray(ids).ravel(), minlength=256)
+    listed = range(len(names)) if every else [int(c) for c in np.argsort(-counts[: len(names)])
+                                               if counts[c] > 0]
+    entries = [(tuple(int(v) for v in colors[c]), names[c], int(counts[c])) for c in listed]
+    if ignore_name is not None and counts[ignore] > 0:
+        rgb = ignore_color(colors) if ignore_rgb is None else tuple(int(v) for v in ignore_rgb)
+        entries.append((rgb, ignore_name, int(counts[ignore])))
+    total = max(int(counts[: len(names)].sum()) + (counts[ignore] if ignore_name else 0), 1)
+    texts = [f"{name} {_share(100 * n / total)}" for _, name, n in entries]
     scale = max(0.35, min(1.0, width / 1280))
     line_h = int(round(22 * scale)) + 4
-    shares = [100 * counts[c] / total for c in present]
-    entries = [f"{names[c]} {f'{v:.0f}%' if v >= 1 else '<1%'}"
-               for c, v in zip(present, shares, strict=True)]
     item_w = max((cv2.getTextSize(t, cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale, 1)[0][0]
-                  for t in entries), default=0) + line_h + 12
+                  for t in texts), default=0) + line_h + 12
     per_row = max(1, width // max(item_w, 1))
-    rows = max(1, math.ceil(len(entries) / per_row))
+    rows = max(1, math.ceil(len(texts) / per_row))
     strip = np.full((rows * line_h + 4, width, 3), 255, np.uint8)
-    for k, (c, text) in enumerate(zip(present, entries, strict=True)):
+    for k, ((rgb, _, _), text) in enumerate(zip(entries, texts, strict=True)):
         r, col = divmod(k, per_row)
         x, y = 4 + col * item_w, 2 + r * line_h
         box = line_h - 6
-        cv2.rectangle(strip, (x, y + 2), (x + box, y + 2 + box),
-                      tuple(int(v) for v in colors[c]), -1)
+        cv2.rectangle(strip, (x, y + 2), (x + box, y + 2 + box), rgb, -1)
         cv2.rectangle(strip, (x, y + 2), (x + box, y + 2 + box), (90, 90, 90), 1)
         cv2.putText(strip, text, (x + box + 5, y + box), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
                     (0, 0, 0), 1, cv2.LINE_AA)
     return strip
 
 
+def _share(percent: float) -> str:
+    return "0%" if percent == 0 else f"{percent:.0f}%" if percent >= 1 else "<1%"
+
+
 def with_legend(rgb: np.ndarray, ids: np.ndarray, names: Sequence[str],
-                colors: np.ndarray) -> np.ndarray:
-    """``rgb`` (an overlay) with :func:`legend_strip` of its classes stacked below."""
-    return np.concatenate([rgb, legend_strip(ids, names, colors, rgb.shape[1])], axis=0)
+                colors: np.ndarray, **options: Any) -> np.ndarray:
+    """``rgb`` (an overlay, a map) with :func:`legend_strip` of ``ids`` stacked below
+    (``options``: its keyword arguments)."""
+    return np.concatenate([rgb, legend_strip(ids, names, colors, rgb.shape[1], **options)],
+                          axis=0)
 
 
 def write_eval_pictures(plots: str | Path, result: Mapping, examples: Sequence[tuple],

@@ -74,19 +74,22 @@ def test_folder_with_a_corrupt_file_and_a_video(tmp_path, capsys):
     video_lib.write_video(inputs / "clip.mp4", np.repeat(images[2:3], 5, axis=0), fps=5)
     out = tmp_path / "out"
     code = predict.main(["--workdir", str(tiny_workdir()), str(inputs), "--out", str(out),
-                         "--quiet", "--save-ids"])
+                         "--quiet", "--save-ids", "--save-codes"])
     captured = capsys.readouterr()
     assert code == 1
     assert "broken.png" in captured.err
     last = json.loads(captured.out.strip().splitlines()[-1])
     assert last["frames"] == 7 and last["failed"] == 1 and last["model_fps"] > 0
     for i in range(2):
-        for sub, ext in (("masks", "png"), ("traversability", "png")):
-            assert video_lib.read_image(out / sub / f"frame{i}.{ext}").shape == (*SIZE, 3)
-        over = video_lib.read_image(out / "overlays" / f"frame{i}.jpg")  # legend strip below
-        assert over.shape[1:] == (SIZE[1], 3) and over.shape[0] > SIZE[0]
+        assert video_lib.read_image(out / "masks" / f"frame{i}.png").shape == (*SIZE, 3)
+        for sub in ("overlays", "traversability"):  # PNG, a legend / key strip below
+            picture = video_lib.read_image(out / sub / f"frame{i}.png")
+            assert picture.shape[1:] == (SIZE[1], 3) and picture.shape[0] > SIZE[0]
         ids = video_lib.read_image(out / "ids" / f"frame{i}.png")[..., 0]
         np.testing.assert_array_equal(ids, tiny_predictor().predict(images[i]))
+        codes = video_lib.read_image(out / "codes" / f"frame{i}.png")[..., 0]
+        np.testing.assert_array_equal(codes, tiny_predictor().traversability(ids))
+    assert not list((out / "overlays").glob("*.jpg"))
     info = video_lib.video_info(out / "videos" / "clip_overlay.mp4")
     assert (info.frame_count, info.height, info.width) == (5, *SIZE)
     summaries = json.loads((out / "summaries.json").read_text())
@@ -94,6 +97,9 @@ def test_folder_with_a_corrupt_file_and_a_video(tmp_path, capsys):
     assert len(summaries["clip.mp4"]) == 5 and len(summaries["frame0.png"]["traversable"]) == 8
     report = json.loads((out / "report.json").read_text())
     assert [f["input"] for f in report["failures"]] == [str(inputs / "broken.png")]
+    assert report["outputs"]["overlays"] == "png" and report["outputs"]["codes"] == "png"
+    assert report["outputs"]["traversability_key"]["2"] == {"level": "traversable",
+                                                            "color": [40, 180, 70]}
 
 
 def test_bench_and_custom_policy(tmp_path, capsys):
@@ -113,7 +119,7 @@ def test_bench_and_custom_policy(tmp_path, capsys):
     for i, image in enumerate(scenes(2)[0]):
         video_lib.write_image(inputs / f"f{i}.png", image)
     assert predict.main(["--workdir", workdir, str(inputs), "--out", str(out), "--quiet",
-                         "--save-ids", "--policy", str(policy)]) == 0
+                         "--save-ids", "--policy", str(policy), "--overlay-format", "jpg"]) == 0
     green, red, grey = (40, 180, 70), (220, 40, 40), (64, 64, 64)  # traversability.COLORS
     for i in range(2):
         ids = video_lib.read_image(out / "ids" / f"f{i}.png")[..., 0]
@@ -122,7 +128,12 @@ def test_bench_and_custom_policy(tmp_path, capsys):
         want[:] = grey  # every class the strict policy does not list
         want[ids == 3] = green  # Sidewalk
         want[(ids == 7) | (ids == 1)] = red  # Grass, Asphalt road
-        np.testing.assert_array_equal(view, want)
+        np.testing.assert_array_equal(view[: SIZE[0]], want)
+        key = view[SIZE[0]:]  # every level's swatch, the unknown one only when present
+        for colour in (green, red, (250, 180, 0)):
+            assert (key == colour).all(-1).any(), colour
+        assert (key == grey).all(-1).any() == (want == grey).all(-1).any()
+        assert (out / "overlays" / f"f{i}.jpg").is_file()
 
 
 def test_unknown_policy_class_fails_before_any_work(tmp_path, monkeypatch, capsys):

@@ -150,3 +150,20 @@ def test_render_and_overlay_colours():
     np.testing.assert_array_equal(over[1, 1], frame[1, 1])  # unknown keeps the frame
     expected = np.floor((100 + trav.COLORS[2].astype(float)) / 2 + 0.5)
     np.testing.assert_array_equal(over[1, 0], expected)
+
+
+def test_rendering_carries_its_key_and_the_codes_are_named():
+    tmap = np.zeros((40, 300), np.uint8)
+    tmap[:, 100:] = 2  # no caution pixel, no unknown one
+    view = trav.render_with_key(tmap)
+    assert view.shape[1] == 300 and view.shape[0] > 40
+    np.testing.assert_array_equal(view[:40], trav.render(tmap))
+    strip = view[40:]
+    for colour in trav.COLORS:  # every level is in the key, present or not
+        assert (strip == colour).all(-1).any(), colour
+    assert not (strip == trav.UNKNOWN_COLOR).all(-1).any()  # unknown only when present
+    tmap[0, 0] = trav.UNKNOWN
+    assert (trav.render_with_key(tmap)[40:] == trav.UNKNOWN_COLOR).all(-1).any()
+    key = trav.key()
+    assert [key[c]["level"] for c in ("0", "1", "2", "255")] == [*trav.LEVELS, "unknown"]
+    assert key["1"]["color"] == trav.COLORS[1].tolist()

@@ -4,16 +4,26 @@
 quoted) or video files (.mp4, .avi, …). Options: ``--checkpoint best|last|STEP``,
 ``--export FILE.jaxexport`` (instead of ``--workdir``), ``--policy FILE`` (traversability policy,
 default ``configs/traversability.yaml``), ``--resize H W`` (run the network at H×W), ``--alpha``,
-``--bands``, ``--save-ids``; ``--bench H W [--runs N]`` times the predictor on a synthetic frame.
+``--bands``, ``--save-ids``, ``--save-codes``, ``--overlay-format png|jpg``; ``--bench H W
+[--runs N]`` times the predictor on a synthetic frame.
 
-Writes under ``--out``: ``masks/NAME.png`` (colour-coded classes), ``overlays/NAME.jpg`` (mask on
-the frame, with a legend of the classes in view and their share below it),
-``traversability/NAME.png`` (red / amber / green), ``ids/NAME.png`` (raw class ids, with
-``--save-ids``), ``videos/NAME_overlay.mp4`` (per video), ``summaries.json`` (the traversability
-summary of every image, a list per video) and ``report.json`` (``inputs`` counts every input
-given, missing and unreadable ones included: ``inputs = succeeded + failed``). It prints the
-achieved FPS (model time and end to end). Unreadable inputs are reported and skipped; the command
-then ends with exit code 1 after listing them.
+Writes under ``--out``:
+
+* ``masks/NAME.png``: colour-coded classes;
+* ``overlays/NAME.png`` (``.jpg`` with ``--overlay-format jpg``): the mask on the frame, with a
+  legend of the classes in view and their share below it;
+* ``traversability/NAME.png``: the map in red (not traversable), amber (caution), green
+  (traversable) and dark grey (unknown), with a key of the levels and their share below it;
+* ``codes/NAME.png`` (``--save-codes``): the raw map, one grey value per pixel: 0 not
+  traversable, 1 caution, 2 traversable, 255 unknown; ``ids/NAME.png`` (``--save-ids``): the
+  raw class ids;
+* ``videos/NAME_overlay.mp4`` (per video), ``summaries.json`` (the traversability summary of
+  every image, a list per video) and ``report.json`` (``inputs`` counts every input given,
+  missing and unreadable ones included: ``inputs = succeeded + failed``; ``outputs`` names the
+  folders and formats written and the traversability key, code → level and colour).
+
+It prints the achieved FPS (model time and end to end). Unreadable inputs are reported and
+skipped; the command then ends with exit code 1 after listing them.
 """
 
 from __future__ import annotations
@@ -104,11 +114,12 @@ class Timer:
 
 def _render(frame_bgr: np.ndarray, ids: np.ndarray, tmap: np.ndarray, table: Any,
             alpha: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mask, overlay (with a legend of the classes in view below it) and traversability view."""
+    """Mask, overlay (with a legend of the classes in view below it) and traversability view
+    (with its key below it)."""
     rgb = frame_bgr[..., ::-1]
     over = viz.with_legend(viz.overlay(rgb, ids, table.colors, alpha), ids, table.names,
                            table.colors)
-    return viz.colorize(ids, table.colors), over, trav.render(tmap)
+    return viz.colorize(ids, table.colors), over, trav.render_with_key(tmap)
 
 
 def process_image(predictor: Predictor, timer: Timer, path: Path, name: str, out: Path,
@@ -118,11 +129,21 @@ def process_image(predictor: Predictor, timer: Timer, path: Path, name: str, out
     tmap = predictor.traversability(ids)
     mask, over, tview = _render(frame, ids, tmap, predictor.class_table, args.alpha)
     video_lib.write_image(out / "masks" / f"{name}.png", mask)
-    video_lib.write_image(out / "overlays" / f"{name}.jpg", over)
+    video_lib.write_image(out / "overlays" / f"{name}.{args.overlay_format}", over)
     video_lib.write_image(out / "traversability" / f"{name}.png", tview)
+    if args.save_codes:
+        video_lib.write_image(out / "codes" / f"{name}.png", tmap)
     if args.save_ids:
         video_lib.write_image(out / "ids" / f"{name}.png", ids)
     return trav.summarize(tmap, bands=args.bands)
+
+
+def outputs(args: argparse.Namespace) -> dict[str, Any]:
+    """What ``report.json`` says about the pictures: folder → format, and the map's key."""
+    written = {"masks": "png", "overlays": args.overlay_format, "traversability": "png"}
+    written.update({"codes": "png"} if args.save_codes else {})
+    written.update({"ids": "png"} if args.save_ids else {})
+    return {**written, "traversability_key": trav.key()}
 
 
 def process_video(predictor: Predictor, timer: Timer, path: Path, name: str, out: Path,
@@ -209,7 +230,7 @@ def bench(predictor: Predictor, height: int, width: int, runs: int, resize: Any)
 
 def make_report(paths: Sequence[Path], not_found: Sequence[tuple[str, str]],
                 failed: Sequence[tuple[str, str]], timer: Timer, wall: float,
-                policy: str) -> dict[str, Any]:
+                policy: str, written: dict[str, Any] | None = None) -> dict[str, Any]:
     """``report.json``: every input given counts (``inputs`` = ``succeeded`` + ``failed``): the
     files found, plus each argument that gave none (missing file, empty folder, glob without
     match); ``failures`` names each failed input and why."""
@@ -219,7 +240,7 @@ def make_report(paths: Sequence[Path], not_found: Sequence[tuple[str, str]],
         "failed": len(failures), "frames": timer.frames,
         "model_fps": timer.frames / timer.model_s if timer.model_s else None,
         "end_to_end_fps": timer.frames / wall if timer.frames and wall > 0 else None,
-        "compile_s": timer.compile_s, "policy": policy,
+        "compile_s": timer.compile_s, "policy": policy, "outputs": written or {},
         "failures": [{"input": p, "error": why} for p, why in failures],
     }
 
@@ -240,6 +261,11 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--alpha", type=float, default=0.5, help="overlay opacity")
     p.add_argument("--bands", type=int, default=8, help="column bands of the summaries")
     p.add_argument("--save-ids", action="store_true", help="also write raw class-id PNGs")
+    p.add_argument("--save-codes", action="store_true",
+                   help="also write the raw traversability codes (0 not traversable, "
+                        "1 caution, 2 traversable, 255 unknown) as grey PNGs under codes/")
+    p.add_argument("--overlay-format", choices=("png", "jpg"), default="png",
+                   help="file format of overlays/ (default png, lossless)")
     p.add_argument("--bench", nargs=2, type=int, metavar=("H", "W"), default=None,
                    help="time the predictor on an H×W synthetic frame and exit")
     p.add_argument("--runs", type=int, default=10, help="timed calls of --bench")
@@ -270,7 +296,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out)
     paths, failures = collect_inputs(args.inputs)
     summaries, more, timer, wall = run_inputs(predictor, paths, out, args)
-    report = make_report(paths, failures, more, timer, wall, predictor.policy.source)
+    report = make_report(paths, failures, more, timer, wall, predictor.policy.source,
+                         outputs(args))
     failures += more
     out.mkdir(parents=True, exist_ok=True)
     files.write_json_atomic(out / "summaries.json", _round(summaries))

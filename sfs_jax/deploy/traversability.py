@@ -6,7 +6,9 @@ example), so a different robot (one that must not climb any curb, one that avoid
 file, not the model. Class names are matched ignoring case, spaces, hyphens and underscores.
 
 Map values (uint8): ``0`` not traversable, ``1`` caution, ``2`` traversable, ``255`` unknown
-(ignored pixels, ids outside the table, classes the policy does not list).
+(ignored pixels, ids outside the table, classes the policy does not list). :func:`key` gives the
+codes with their names and rendering colours (``predict`` writes it into ``report.json``);
+:func:`render_with_key` draws a map with that key below it.
 
 :func:`summarize` reduces a map to what a local planner needs each frame: the traversable (and
 caution) fraction in a few column bands of the lower part of the image, where the ground right in
@@ -207,6 +209,24 @@ def render(tmap: np.ndarray) -> np.ndarray:
     palette[:] = UNKNOWN_COLOR
     palette[: len(COLORS)] = COLORS
     return palette[np.asarray(tmap, np.uint8)]
+
+
+def key() -> dict[str, dict[str, Any]]:
+    """``{code: {'level', 'color'}}`` of every map value, as written beside the pictures."""
+    out = {str(v): {"level": name, "color": [int(c) for c in COLORS[v]]}
+           for v, name in enumerate(LEVELS)}
+    out[str(UNKNOWN)] = {"level": "unknown", "color": list(UNKNOWN_COLOR)}
+    return out
+
+
+def render_with_key(tmap: np.ndarray) -> np.ndarray:
+    """:func:`render` with a strip below it: every level's colour, name and share of the frame,
+    and the unknown pixels' when there are any."""
+    from sfs_jax import viz
+
+    names = [level.replace("_", " ") for level in LEVELS]
+    return viz.with_legend(render(tmap), tmap, names, COLORS, every=True, ignore=UNKNOWN,
+                           ignore_name="unknown", ignore_rgb=UNKNOWN_COLOR)
 
 
 def overlay(image: np.ndarray, tmap: np.ndarray, alpha: float = 0.45) -> np.ndarray:
