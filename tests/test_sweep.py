@@ -367,3 +367,91 @@ def test_archive_follows_each_run_so_a_lost_machine_keeps_them(tmp_path, monkeyp
     record = json.loads((kept / "sweep.json").read_text())
     assert [r["state"] for r in record["runs"]] == ["done"] * 8
     assert (kept / "summary_test.md").read_text().count("| done |") == 8  # its own summary
+
+
+# ----------------------------------------------------------------------------- time limit
+
+
+class Stopped(Exception):
+    """Stands in for the trainer's ``TrainingStopped`` (a checkpoint at a step boundary)."""
+
+    def __init__(self, signum=None):
+        super().__init__("stopped")
+        self.signum = signum
+
+
+@pytest.fixture
+def trainer_stops(monkeypatch):
+    """The trainer's stop exception, as the runner finds it once training has loaded."""
+    import sys
+    import types
+
+    monkeypatch.setitem(sys.modules, "sfs_jax.training.signals",
+                        types.SimpleNamespace(TrainingStopped=Stopped))
+
+
+class StoppingRun(FakeRun):
+    """Stops the chosen runs on their first attempt, with ``signum`` (None: the time budget)."""
+
+    def __init__(self, stop=(), signum=None):
+        super().__init__()
+        self.stop, self.signum, self.limits = set(stop), signum, []
+
+    def __call__(self, config, workdir):
+        key = f"{config.model.name}-{config.model.dcrm.enabled}-{config.seed}"
+        self.limits.append(config.train.max_minutes)
+        if key in self.stop:
+            self.stop.discard(key)
+            self.calls.append(key)
+            (Path(workdir) / "config.json").write_text(config_lib.to_json(config))
+            raise Stopped(self.signum)
+        return super().__call__(config, workdir)
+
+
+def test_a_run_stopped_at_the_time_limit_is_resumed_by_the_next_call(tmp_path, trainer_stops):
+    sweep = tiny_sweep(grid={"model.name": ["bisenet"]}, group_by=["model.name"])
+    first = StoppingRun(stop={"bisenet-True-0"})
+    result = runner.run_sweep(sweep, tmp_path, run_fn=first, progress=False, time_limit=30)
+    assert result.ok and result.stopped == ["model.name=bisenet/seed=0"]
+    assert result.ran == ["model.name=bisenet/seed=1"] and first.limits == [30.0, 30.0]
+    assert result.states["model.name=bisenet/seed=0"] not in runner.FINISHED
+    record = json.loads((tmp_path / "sweep.json").read_text())
+    assert [r["state"] for r in record["runs"]] == ["stopped", "done"]
+    # The limit is no part of the experiment: the next call resumes it with another limit or none.
+    again = StoppingRun()
+    assert runner.run_sweep(sweep, tmp_path, run_fn=again, progress=False).ok
+    assert again.calls == ["bisenet-True-0"] and again.limits == [0.0]
+    with pytest.raises(spec_lib.SweepError, match="--time-limit must be a positive"):
+        runner.run_sweep(sweep, tmp_path, run_fn=again, progress=False, time_limit=0)
+
+
+def test_a_run_returning_without_eval_under_a_time_limit_is_stopped_not_failed(tmp_path):
+    def stops(config, workdir):
+        (Path(workdir) / "config.json").write_text(config_lib.to_json(config))
+
+    sweep = tiny_sweep(grid={"model.name": ["bisenet"]}, seeds=[0], group_by=["model.name"])
+    result = runner.run_sweep(sweep, tmp_path / "a", run_fn=stops, progress=False, time_limit=5)
+    assert result.ok and result.stopped == ["model.name=bisenet/seed=0"]
+    result = runner.run_sweep(sweep, tmp_path / "b", run_fn=stops, progress=False)
+    assert result.failed == ["model.name=bisenet/seed=0"]  # without a limit it is a bug
+
+
+def test_the_sweep_cli_exits_3_for_a_stopped_run_and_ends_on_the_warning_signal(
+        tmp_path, trainer_stops, capsys):
+    import signal
+
+    sweep_file = tmp_path / "s.py"
+    sweep_file.write_text("from sfs_jax.config import base_config\n"
+                          "def get_sweep():\n"
+                          "    return {'base': base_config(), 'seeds': [0, 1]}\n")
+    args = [str(sweep_file), "--workdir", str(tmp_path / "out"), "--no-progress"]
+    budget = StoppingRun(stop={"bisenet-True-0"})
+    assert sweep_cli.main([*args, "--time-limit", "1"], run_fn=budget) == 3
+    assert len(budget.calls) == 2 and "stopped at the time limit" in capsys.readouterr().err
+    warned = StoppingRun(stop={"bisenet-True-0"}, signum=signal.SIGUSR1)
+    os_handler = signal.getsignal(signal.SIGUSR1)
+    assert sweep_cli.main(args, run_fn=warned) == 3  # the job's end is near: the sweep stops
+    assert warned.calls == ["bisenet-True-0"]
+    assert "signal SIGUSR1" in capsys.readouterr().err
+    assert signal.getsignal(signal.SIGUSR1) == os_handler  # the sweep's handler is gone again
+    assert sweep_cli.main(args, run_fn=FakeRun()) == 0

@@ -149,6 +149,6 @@ def test_emit_slurm_writes_an_array_and_a_dependent_aggregation(sweep_file, tmp_
     assert "--aggregate-only" in agg and "--eval-split test" in agg and "--gres" not in agg
     assert f"--archive {tmp_path / 'kept'}" in train and f"--archive {tmp_path / 'kept'}" in agg
     submit = (scripts / "submit.sh").read_text()
-    assert "sbatch --parsable train.sbatch" in submit
+    assert f"sbatch --parsable {scripts / 'train.sbatch'}" in submit
     assert "--dependency=afterany:" in submit and "aggregate.sbatch" in submit
     assert not out.exists() or not any(out.glob("*/seed=*"))  # nothing trained

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -19,7 +20,7 @@ import ml_collections
 from sfs_jax import config as config_lib
 from sfs_jax import files
 from sfs_jax.studies import aggregate as aggregate_lib
-from sfs_jax.studies import archive, claim
+from sfs_jax.studies import archive, claim, slurm
 from sfs_jax.studies.record import SweepRecord, config_diff, now, run_state
 from sfs_jax.studies.spec import (
     RunSpec,
@@ -33,6 +34,37 @@ from sfs_jax.studies.spec import (
 RunFn = Callable[[ml_collections.ConfigDict, Path], Any]
 #: Run states that count as finished: trained here (``done``) or held by the archive.
 FINISHED = ("done", "archived")
+#: The config key the sweep's ``--time-limit`` sets in every run: the run stops at a step
+#: boundary with a checkpoint once this many minutes of training have passed. A budget of one
+#: sweep call, not part of the experiment (one of ``run.NEUTRAL_KEYS``): a later call may resume
+#: with another limit or none.
+TIME_LIMIT_KEY = "train.max_minutes"
+
+
+class StopRequested(KeyboardInterrupt):
+    """A signal asked the sweep to stop (Slurm's warning that the time limit is near, SIGTERM,
+    Ctrl-C): the run in progress is left resumable and the sweep exits with ``exit_code``
+    (:data:`slurm.EXIT_STOPPED` for the warning, ``128 + signal`` otherwise)."""
+
+    def __init__(self, message: str, exit_code: int = slurm.EXIT_STOPPED) -> None:
+        super().__init__(message)
+        self.exit_code = exit_code
+
+
+def stop_for_signal(signum: int) -> StopRequested:
+    """The sweep's stop for a signal the run (or the sweep) received."""
+    code = slurm.EXIT_STOPPED if signum == getattr(signal, "SIGUSR1", None) else 128 + signum
+    return StopRequested(f"signal {signal.Signals(signum).name}", code)
+
+
+def _training_stop(e: BaseException) -> tuple[bool, int | None]:
+    """Whether ``e`` is the trainer's clean stop (``TrainingStopped``: a checkpoint at a step
+    boundary), and its signal (``None``: the time budget)."""
+    signals = sys.modules.get("sfs_jax.training.signals")  # not loaded: not raised by it
+    kind = getattr(signals, "TrainingStopped", None)
+    if kind is None or not isinstance(e, kind):
+        return False, None
+    return True, getattr(e, "signum", None)
 
 
 def _default_run_fn() -> RunFn:
@@ -71,6 +103,10 @@ def run_in_subprocess(config: ml_collections.ConfigDict, workdir: Path) -> None:
             except subprocess.TimeoutExpired:
                 proc.kill()
             raise
+    if rc == slurm.EXIT_STOPPED:  # the time budget: a checkpoint, no eval.json
+        return
+    if rc - 128 in (int(signal.SIGINT), int(signal.SIGTERM), int(getattr(signal, "SIGUSR1", 0))):
+        raise stop_for_signal(rc - 128)  # it stopped on the signal with a checkpoint
     if rc != 0:
         tail = "".join(log_path.read_text().splitlines(keepends=True)[-40:])
         raise RuntimeError(f"python -m sfs_jax.train exited with status {rc}; "
@@ -86,6 +122,7 @@ class SweepResult:
     failed: list[str]
     eval_failed: list[str] = dataclasses.field(default_factory=list)  # "name: split"
     selected: list[RunSpec] = dataclasses.field(default_factory=list)  # what this worker took
+    stopped: list[str] = dataclasses.field(default_factory=list)  # at the time limit: resumable
 
     @property
     def ok(self) -> bool:
@@ -99,7 +136,8 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
               aggregate: bool = True, check_values: bool | None = None,
               eval_splits: Sequence[str] = (), index: int | None = None,
               shard: tuple[int, int] | None = None,
-              archive_dir: str | Path | None = None) -> SweepResult:
+              archive_dir: str | Path | None = None,
+              time_limit: float | None = None) -> SweepResult:
     """Validate every run, then train the unfinished ones in order (see the module docstring).
 
     ``run_fn(config, workdir)`` trains one run (default :func:`sfs_jax.training.train.run`); it
@@ -121,12 +159,18 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
     ``only`` / ``index`` / ``shard`` pick runs (:func:`select_runs`). Several workers may run the
     same sweep folder at once: each run is trained only under its claim (:mod:`.claim`); a run
     another live worker holds is skipped, one whose worker died is claimed and resumed.
+
+    ``time_limit`` (minutes) sets :data:`TIME_LIMIT_KEY` in every run's config; it is a budget of
+    this call, not part of the experiment. A run that returns without ``eval.json`` under a time
+    limit stopped before its end: it is ``stopped`` (neither done nor failed) and the next call
+    resumes it.
     """
     sweep_dir = Path(sweep_dir)
     if not isinstance(set_overrides, Mapping):
         set_overrides = parse_set(set_overrides)
     runs, configs = _checked_runs(sweep, set_overrides, base,
                                   check_values if check_values is not None else run_fn is None)
+    configs = with_time_limit(configs, time_limit)
     selected = select_runs(runs, only=only, index=index, shard=shard)
     mismatched = [f"{r.name} ({'; '.join(d)})" for r in selected
                   if (d := config_diff(sweep_dir / r.name, configs[r.name]))]
@@ -150,7 +194,7 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
         run_fn = run_in_subprocess if use_subprocess else _default_run_fn()
     eval_failed = _archive(sweep_dir, archive_dir)
     todo = [r for r in selected if states[r.name] not in FINISHED]
-    ran, failed = [], []
+    outcomes: dict[str, list[str]] = {"ran": [], "failed": [], "stopped": []}
     evaluated: set[str] = set()  # runs whose extra splits this worker has tried
     eval_failed += _evaluate_finished(sweep_dir, [r for r in selected if states[r.name] == "done"],
                                       eval_splits, evaluated, progress)
@@ -170,9 +214,12 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
                     if run_state(workdir) != "done":  # it may have finished since the listing
                         held.log()
                         error = _train_one(record, run, configs[run.name], workdir, run_fn)
-                        (failed if error else ran).append(run.name)
-                        if error:
-                            bar.write(f"run {run.name} failed: {error}")
+                        kind = "ran" if error is None else "failed" if error else "stopped"
+                        outcomes[kind].append(run.name)
+                        if error is not None:
+                            bar.write(f"run {run.name} failed: {error}" if error else
+                                      f"run {run.name} stopped at the time limit; "
+                                      "run the sweep again to resume it")
                         else:  # now, so a sweep killed later keeps this run's extra splits
                             eval_failed += evaluate_splits(sweep_dir, run, eval_splits)
                             evaluated.add(run.name)
@@ -188,8 +235,28 @@ def run_sweep(sweep: Sweep, sweep_dir: str | Path, *,
         _aggregate(sweep_dir, eval_splits)
         if archive_dir is not None:
             _aggregate(Path(archive_dir), eval_splits)
-    return SweepResult(sweep_dir, runs, states, ran=ran, failed=failed, eval_failed=eval_failed,
-                       selected=selected)
+    return SweepResult(sweep_dir, runs, states, eval_failed=eval_failed, selected=selected,
+                       **outcomes)
+
+
+def with_time_limit(configs: Mapping[str, ml_collections.ConfigDict], minutes: float | None
+                    ) -> dict[str, ml_collections.ConfigDict]:
+    """Every config with :data:`TIME_LIMIT_KEY` set to ``minutes`` (unchanged when ``None``)."""
+    if minutes is None:
+        return dict(configs)
+    if not minutes > 0:
+        raise SweepError(f"--time-limit must be a positive number of minutes, got {minutes}")
+    try:
+        return {name: config_lib.apply_overrides(c, {TIME_LIMIT_KEY: float(minutes)})
+                for name, c in configs.items()}
+    except KeyError:
+        raise SweepError(f"--time-limit needs the config key '{TIME_LIMIT_KEY}', which this "
+                         "version's config schema (sfs_jax/config.py) lacks") from None
+
+
+def _time_limited(config: ml_collections.ConfigDict) -> bool:
+    section, key = TIME_LIMIT_KEY.split(".")
+    return bool(config[section].get(key))
 
 
 def select_runs(runs: Sequence[RunSpec], *, only: str | None = None, index: int | None = None,
@@ -232,8 +299,10 @@ def _checked_runs(sweep: Sweep, set_overrides: Mapping[str, Any], base: str | Pa
 
 def _train_one(record: SweepRecord, run: RunSpec, config: ml_collections.ConfigDict,
                workdir: Path, run_fn: RunFn) -> str | None:
-    """Train one run and record it; returns the error text of a failed run (None when done).
-    ``KeyboardInterrupt`` / ``SystemExit`` are recorded and re-raised."""
+    """Train one run and record it; returns the error text of a failed run, ``""`` for a run
+    stopped at its time limit (resumable), ``None`` when done. ``KeyboardInterrupt`` /
+    ``SystemExit`` are recorded and re-raised (a :class:`StopRequested` as ``stopped``); the
+    trainer's stop on a signal becomes a :class:`StopRequested`."""
     workdir.mkdir(parents=True, exist_ok=True)
     (workdir / "error.json").unlink(missing_ok=True)
     start = time.time()
@@ -241,11 +310,21 @@ def _train_one(record: SweepRecord, run: RunSpec, config: ml_collections.ConfigD
     try:
         run_fn(config, workdir)
         if not (workdir / "eval.json").is_file():
+            if _time_limited(config):
+                record.update(run.name, state="stopped", seconds=round(time.time() - start, 1))
+                return ""
             raise RuntimeError(f"the run returned without writing {workdir / 'eval.json'}")
-    except (KeyboardInterrupt, SystemExit):
-        record.update(run.name, state="interrupted", seconds=round(time.time() - start, 1))
+    except (KeyboardInterrupt, SystemExit) as e:
+        state = "stopped" if isinstance(e, StopRequested) else "interrupted"
+        record.update(run.name, state=state, seconds=round(time.time() - start, 1))
         raise
     except Exception as e:  # noqa: BLE001 - a failed run must not stop the sweep
+        stopped, signum = _training_stop(e)
+        if stopped:
+            record.update(run.name, state="stopped", seconds=round(time.time() - start, 1))
+            if signum is not None:  # the job is ending: so is the sweep
+                raise stop_for_signal(signum) from None
+            return ""
         tb = traceback.format_exc()
         files.write_json_atomic(workdir / "error.json", {
             "run": run.name, "error": f"{type(e).__name__}: {e}", "traceback": tb,

@@ -20,7 +20,8 @@ Every run has its own workdir ``SWEEP_DIR/<varied overrides>/seed=<s>``; ``SWEEP
 records the runs and their states. A run whose workdir holds ``eval.json`` is done and skipped; any
 other run is (re)started and ``train.run`` resumes it from its checkpoint, so a killed sweep picks
 up where it stopped. A failing run is recorded (``error.json`` + ``sweep.json``) and the sweep goes
-on; the exit status is non-zero if any run failed. The sweep ends with
+on; the exit status is 1 if any run failed, 3 if runs stopped at ``--time-limit`` (the next call
+resumes them), 0 when every run is done. The sweep ends with
 :mod:`sfs_jax.studies.aggregate`.
 
 Runs execute in this process by default: starting JAX and compiling costs seconds per process,
