@@ -52,6 +52,7 @@ def base_config() -> ml_collections.ConfigDict:
     c.data.image_dir = "images"  # folder datasets: <root>/<image_dir>/<split>/...
     c.data.mask_dir = "masks"
     c.data.list_file = ""  # folder datasets: optional '<split>.txt' pattern, '{split}' substituted
+    c.data.val_list = ""  # folder datasets: names list of the val images; train = all the others
     c.data.mask_suffix = ""  # folder datasets: masks named <image name><suffix>, e.g. '_l'
     c.data.mask_format = "index"  # index | color
     c.data.id_map = ""  # JSON {source_id: target_id}; unmapped ids become ignore

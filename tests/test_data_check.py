@@ -3,6 +3,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from PIL import Image
 
 from sfs_jax.classes import SFS_CLASSES
@@ -92,3 +93,14 @@ def test_preview_and_bench(tmp_path, capsys):
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert [r["loader"] for r in rows] == ["plain", "grain"]
     assert all(r["images_per_s"] > 0 for r in rows) and rows[1]["crop"] == [16, 16]
+
+
+def test_check_help_lists_the_config_flags_in_effect(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["check", "--help", "--config.data.root=/data/mine"])
+    out = capsys.readouterr().out
+    assert done.value.code == 0
+    assert "--config.data.root='/data/mine'" in out and "folder datasets and CamVid" in out
+    for key in ("data.mask_suffix", "data.list_file", "data.val_list", "data.classes",
+                "eval.split", "--config FILE"):
+        assert key in out, key

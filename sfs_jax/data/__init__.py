@@ -114,7 +114,14 @@ def _folder(data_config: Any, split: str, table: ClassTable) -> FolderSource:
         data_config.root, split_name(data_config, split), table,
         image_dir=data_config.image_dir, mask_dir=data_config.mask_dir,
         list_file=data_config.list_file, mask_format=data_config.mask_format,
-        id_map=parse_id_map(data_config.id_map, len(table)), mask_suffix=data_config.mask_suffix)
+        id_map=parse_id_map(data_config.id_map, len(table)), mask_suffix=data_config.mask_suffix,
+        **holdout(data_config))
+
+
+def holdout(data_config: Any) -> dict[str, Any]:
+    """``data.val_list`` and the three split names, as :func:`folder_pairs` takes them."""
+    return {"val_list": str(data_config.get("val_list", "") or ""),
+            "splits": tuple(str(data_config[f"{s}_split"]) for s in ("train", "val", "test"))}
 
 
 def __getattr__(name: str):

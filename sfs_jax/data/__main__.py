@@ -56,6 +56,45 @@ def preview(out: str | Path, num: int = 6, size: Sequence[int] = (192, 256), see
     return viz.save_figure(fig, out, dpi=110, layout=False)
 
 
+# The config keys ``check`` reads, listed by ``check --help`` with the values in effect.
+CHECK_KEYS = ("data.source", "data.root", "data.classes", "data.image_dir", "data.mask_dir",
+              "data.mask_suffix", "data.list_file", "data.val_list", "data.mask_format",
+              "data.id_map", "data.train_split", "data.val_split", "data.test_split",
+              "eval.split")
+
+
+def schema_comments() -> dict[str, str]:
+    """``{'data.root': 'folder datasets and CamVid', …}``: the inline comments of
+    ``config.base_config()``, the one place the keys are described."""
+    import inspect
+    import re
+
+    from sfs_jax import config as config_lib
+
+    out = {}
+    for line in inspect.getsource(config_lib.base_config).splitlines():
+        m = re.match(r"\s*c\.([\w.]+) = .*?\s+#\s*(.+)$", line)
+        if m:
+            out[m.group(1)] = m.group(2)
+    return out
+
+
+def config_flags_help(config: Any, keys: Sequence[str] = CHECK_KEYS) -> str:
+    """The ``--config.KEY=VALUE`` flags of ``keys``: value in effect and what the key means."""
+    comments = schema_comments()
+    lines = ["config flags (anywhere on the line; shown with the values in effect; any key of",
+             "sfs_jax/config.py works):",
+             f"  {'--config FILE':<36s} a config file (default: the schema's defaults)"]
+    for key in keys:
+        group, name = key.split(".")
+        value = config[group][name]
+        flag = f"--config.{key}={value!r}" if isinstance(value, str) else \
+            f"--config.{key}={value}"
+        note = comments.get(key, "")
+        lines.append(f"  {flag:<36s} {note}".rstrip())
+    return "\n".join(lines)
+
+
 def check(config: Any, split: str, limit: int = 0) -> int:
     """``check``: every split (or the listed ones); any error is one line, never a traceback."""
     from sfs_jax.data.check import check_splits
@@ -84,11 +123,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     for name in ("check", "bench", "preview"):
-        p = sub.add_parser(name)
+        p = sub.add_parser(name, formatter_class=argparse.RawDescriptionHelpFormatter,
+                           epilog=config_flags_help(config) if name == "check" else None)
         if name == "check":
             p.add_argument("--split", default="all",
                            help="train | val | test | a list 'train,val' | all (default)")
-            p.add_argument("--limit", type=int, default=0, help="scan only the first N items")
+            p.add_argument("--limit", type=int, default=0,
+                           help="scan only the first N items of each split (default 0: all)")
         elif name == "bench":
             p.add_argument("--workers", default="0,1,2", help="comma-separated worker counts")
             p.add_argument("--steps", type=int, default=10)

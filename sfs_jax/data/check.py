@@ -57,7 +57,7 @@ class Report:
 
 def split_missing(data_config: Any, split: str) -> str:
     """Why a folder/CamVid split is absent as a whole (no split folder or list file), else ''."""
-    from sfs_jax.data import split_name
+    from sfs_jax.data import holdout, split_name
 
     root, name = Path(str(data_config.root)), split_name(data_config, split)
     if data_config.source not in ("folder", "camvid") or not str(data_config.root).strip() \
@@ -65,6 +65,8 @@ def split_missing(data_config: Any, split: str) -> str:
         return ""
     if data_config.source == "camvid":
         path = root / f"{name}.txt"
+    elif holdout(data_config)["val_list"] and split in ("train", "val"):
+        path = root / data_config.image_dir  # both come from one folder, see folder_pairs
     elif data_config.list_file:
         path = Path(data_config.list_file.replace("{split}", name))
         path = root / path if not path.is_absolute() and (root / path).is_file() else path

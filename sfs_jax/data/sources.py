@@ -2,16 +2,16 @@
 
 A source is anything with ``__len__`` and ``__getitem__(i) -> {'image', 'label', 'name'}`` where
 ``image`` is uint8 ``H×W×3`` RGB and ``label`` uint8 ``H×W`` with values ``0..C-1`` or ``IGNORE``.
-Pairing problems (missing or unpaired files) are found when a source is built and reported in one
-error listing every offender; problems of one item (unreadable file, size mismatch, colours or ids
-outside the class table) are raised as ``DatasetError`` naming the file when that item is read.
+Pairing problems (:mod:`sfs_jax.data.pairing`: missing or unpaired files) are found when a
+source is built and reported in one error listing every offender; problems of one item
+(unreadable file, size mismatch, colours or ids outside the class table) are raised as
+``DatasetError`` naming the file when that item is read.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -20,8 +20,16 @@ import numpy as np
 from PIL import Image
 
 from sfs_jax.classes import CAMVID_UNLABELLED, IGNORE, ClassTable
+from sfs_jax.data.pairing import (  # noqa: F401 - pairing names, re-exported
+    IMAGE_EXTS,
+    Pair,
+    camvid_pairs,
+    check_root,
+    folder_pairs,
+    pairs_from_list,
+    pairs_from_stems,
+)
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 MASK_FORMATS = ("index", "color")
 _MAX_LISTED = 20  # offenders listed in one error message
 
@@ -34,154 +42,10 @@ class DatasetError(ValueError):
         self.path = None if path is None else str(path)
 
 
-@dataclass(frozen=True)
-class Pair:
-    image: Path
-    mask: Path
-    name: str
-
-
 def _problem_error(what: str, problems: Sequence[str]) -> DatasetError:
     listed = "\n  ".join(problems[:_MAX_LISTED])
     more = f"\n  ... and {len(problems) - _MAX_LISTED} more" if len(problems) > _MAX_LISTED else ""
     return DatasetError(f"{what}: {len(problems)} problem(s):\n  {listed}{more}")
-
-
-# ---------------------------------------------------------------------------------------------
-# Pairing
-
-
-def _resolve(root: Path, text: str) -> Path:
-    path = Path(text)
-    if path.is_absolute() and path.exists():
-        return path
-    return root / text.lstrip("/")
-
-
-def pairs_from_list(root: str | Path, list_file: str | Path,
-                    resolve=_resolve) -> tuple[list[Pair], list[str]]:
-    """Pairs from a list file of ``image_path mask_path`` lines (relative to ``root``).
-
-    Returns ``(pairs, problems)``; every problem names the list file's line or the missing file.
-    """
-    root, list_file = Path(root), Path(list_file)
-    if not list_file.is_absolute() and (root / list_file).is_file():
-        list_file = root / list_file  # relative names are looked up under the root first
-    if not list_file.is_file():
-        return [], [f"list file not found: {list_file}"]
-    pairs, problems = [], []
-    for n, line in enumerate(list_file.read_text().splitlines(), start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        fields = line.split()
-        if len(fields) != 2:
-            problems.append(f"{list_file}:{n}: expected 'image_path mask_path', got {line!r}")
-            continue
-        image, mask = resolve(root, fields[0]), resolve(root, fields[1])
-        missing = [str(p) for p in (image, mask) if not p.is_file()]
-        if missing:
-            problems.extend(f"missing file {p} ({list_file}:{n})" for p in missing)
-            continue
-        pairs.append(Pair(image, mask, image.stem))
-    if not pairs and not problems:
-        problems.append(f"list file {list_file} lists no pairs")
-    return pairs, problems
-
-
-def _files_by_key(folder: Path, exts: Sequence[str]) -> tuple[dict[str, Path], list[str]]:
-    files: dict[str, Path] = {}
-    problems = []
-    for path in sorted(folder.rglob("*")):
-        if path.is_file() and path.suffix.lower() in exts:
-            key = path.relative_to(folder).with_suffix("").as_posix()
-            if key in files:
-                problems.append(f"two files share the stem '{key}': {files[key]} and {path}")
-            files[key] = path
-    return files, problems
-
-
-def pairs_from_stems(image_dir: str | Path, mask_dir: str | Path,
-                     mask_suffix: str = "") -> tuple[list[Pair], list[str]]:
-    """Pairs images and masks whose paths below the two folders match up to the extension, the
-    mask's name ending in ``mask_suffix`` (``N.jpg`` ↔ ``N_l.png`` with ``'_l'``).
-
-    The two folders may be one (``data.image_dir == data.mask_dir``) when ``mask_suffix`` tells
-    masks from images. Unpaired files that a different suffix would pair become one hint line.
-    """
-    image_dir, mask_dir = Path(image_dir), Path(mask_dir)
-    problems = [f"directory not found: {d}" for d in dict.fromkeys((image_dir, mask_dir))
-                if not d.is_dir()]
-    if problems:
-        return [], problems
-    images, p1 = _files_by_key(image_dir, IMAGE_EXTS)
-    masks, p2 = _files_by_key(mask_dir, IMAGE_EXTS) if mask_dir != image_dir else (images, [])
-    problems = p1 + p2
-    if mask_dir == image_dir:
-        if not mask_suffix:
-            return [], [f"images and masks share the folder {image_dir}: set data.mask_suffix "
-                        f"(masks named <image name><suffix>, e.g. '_l')"
-                        + _same_folder_hint(images)]
-        masks = {k: v for k, v in images.items() if k.endswith(mask_suffix)}
-        images = {k: v for k, v in images.items() if not k.endswith(mask_suffix)}
-    by_image = {k[: len(k) - len(mask_suffix)]: v for k, v in masks.items()
-                if k.endswith(mask_suffix)}
-    lone_images = sorted(images.keys() - by_image.keys())
-    lone_masks = sorted([k + mask_suffix for k in by_image.keys() - images.keys()]
-                        + [k for k in masks if not k.endswith(mask_suffix)])
-    hint, lone_images, lone_masks = _suffix_hint(images, masks, lone_images, lone_masks,
-                                                 mask_suffix)
-    problems += [hint] if hint else []
-    problems += [f"image without mask: {images[k]}" for k in lone_images]
-    problems += [f"mask without image: {masks[k]}" for k in lone_masks]
-    pairs = [Pair(images[k], by_image[k], Path(k).name)
-             for k in sorted(images.keys() & by_image.keys())]
-    if not images and not masks:
-        problems.append(f"no images found in {image_dir}")
-    return pairs, problems
-
-
-def _suffix_hint(images: Mapping[str, Path], masks: Mapping[str, Path], lone_images: list[str],
-                 lone_masks: list[str], mask_suffix: str) -> tuple[str, list[str], list[str]]:
-    """One line when unpaired masks (``lone_masks``: keys as on disk) are named
-    ``<image key><s>`` for one other suffix ``s``; the files it explains leave the lists."""
-    if not lone_images or not lone_masks:
-        return "", lone_images, lone_masks
-    wanted = set(lone_images)
-    found: dict[str, list[tuple[str, str]]] = {}
-    for m in lone_masks:
-        for cut in range(len(m), 0, -1):
-            if m[:cut] in wanted:
-                found.setdefault(m[cut:], []).append((m[:cut], m))
-                break
-    if not found:
-        return "", lone_images, lone_masks
-    suffix, hits = max(found.items(), key=lambda kv: len(kv[1]))
-    image_key, mask_key = hits[0]
-    fix = (f"set data.mask_suffix={suffix}" if suffix
-           else "leave data.mask_suffix empty (masks share the image's name)")
-    expected = f" named <image name>{mask_suffix}" if mask_suffix else ""
-    hint = (f"{len(hits)} image(s) have no mask{expected} but one named <image name>{suffix} "
-            f"(e.g. {images[image_key]} and {masks[mask_key]}): {fix}")
-    explained_images = {i for i, _ in hits}
-    explained_masks = {m for _, m in hits}
-    return (hint, [k for k in lone_images if k not in explained_images],
-            [k for k in lone_masks if k not in explained_masks])
-
-
-def _same_folder_hint(files: Mapping[str, Path]) -> str:
-    """'; the masks look named <name>_l' when one suffix pairs most files of a shared folder."""
-    keys = set(files)
-    counts: dict[str, int] = {}
-    for k in keys:
-        for cut in range(len(k) - 1, 0, -1):
-            if k[:cut] in keys:
-                counts[k[cut:]] = counts.get(k[cut:], 0) + 1
-                break
-    if not counts:
-        return ""
-    suffix = max(counts, key=counts.get)
-    return f"; the masks look named <image name>{suffix}: set data.mask_suffix={suffix}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -389,66 +253,20 @@ class FolderSource:
                 f"mask_format={self.decode.mask_format!r}, first={str(first)!r})")
 
 
-def check_root(root: str | Path, what: str = "dataset root") -> list[str]:
-    """``[]`` for an existing folder, else the one problem: empty (never the current folder) or
-    not found, with "(set data.root)"."""
-    if not str(root).strip():
-        return ["data.root is empty (set data.root to the dataset folder)"]
-    if not Path(root).is_dir():
-        return [f"{what} not found: '{root}' (set data.root)"]
-    return []
-
-
-def folder_pairs(root: str | Path, split: str, *, image_dir: str = "images",
-                 mask_dir: str = "masks", list_file: str = "", mask_suffix: str = ""
-                 ) -> tuple[list[Pair], list[str]]:
-    """Pairs of a folder dataset's split: by list file (``{split}`` substituted) or by stems."""
-    problems = check_root(root)
-    if problems:
-        return [], problems
-    root = Path(root)
-    if list_file:
-        return pairs_from_list(root, list_file.replace("{split}", split))
-    pairs, problems = pairs_from_stems(root / image_dir / split, root / mask_dir / split,
-                                       mask_suffix)
-    if problems and problems[0].startswith("directory not found"):
-        held = sorted(p.name for p in root.iterdir() if p.is_dir())[:8]
-        problems[0] += (f" (a folder dataset reads <data.root>/<data.image_dir>/<split> and "
-                        f"<data.root>/<data.mask_dir>/<split>; {root} holds the folders "
-                        f"{held or 'none'})")
-    return pairs, problems
-
-
 def folder_source(root: str | Path, split: str, table: ClassTable, *, image_dir: str = "images",
                   mask_dir: str = "masks", list_file: str = "", mask_format: str = "index",
-                  id_map: Mapping[int, int] | None = None, mask_suffix: str = ""
+                  id_map: Mapping[int, int] | None = None, mask_suffix: str = "",
+                  val_list: str = "", splits: Sequence[str] = ("train", "val", "test")
                   ) -> FolderSource:
-    """A folder dataset's split; raises one ``DatasetError`` listing every pairing problem."""
+    """A folder dataset's split (see :func:`~sfs_jax.data.pairing.folder_pairs`); raises one
+    ``DatasetError`` listing every pairing problem."""
     pairs, problems = folder_pairs(root, split, image_dir=image_dir, mask_dir=mask_dir,
-                                   list_file=list_file, mask_suffix=mask_suffix)
+                                   list_file=list_file, mask_suffix=mask_suffix,
+                                   val_list=val_list, splits=splits)
     if problems:
         raise _problem_error(f"folder dataset {root} split '{split}'", problems)
     return FolderSource(pairs, table, mask_format=mask_format, id_map=id_map,
                         name=f"{Path(root).name}/{split}")
-
-
-def _resolve_camvid(root: Path, text: str) -> Path:
-    """'/SegNet/CamVid/train/x.png' -> <root>/train/x.png (root = the CamVid folder)."""
-    rel = text.lstrip("/")
-    if rel.startswith("SegNet/"):
-        rel = rel[len("SegNet/"):]
-    parts = Path(rel).parts
-    if parts and parts[0] == root.name and not (root / parts[0]).exists():
-        rel = Path(*parts[1:]).as_posix()
-    return root / rel
-
-
-def camvid_pairs(root: str | Path, split: str) -> tuple[list[Pair], list[str]]:
-    problems = check_root(root, "CamVid root")
-    if problems:
-        return [], problems
-    root = Path(root)
-    return pairs_from_list(root, root / f"{split}.txt", resolve=_resolve_camvid)
 
 
 def camvid_id_map() -> dict[int, int]:

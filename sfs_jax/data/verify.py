@@ -30,10 +30,10 @@ import numpy as np
 from PIL import Image
 
 from sfs_jax.classes import IGNORE
+from sfs_jax.data.pairing import Pair
 from sfs_jax.data.sources import (
     DatasetError,
     MaskDecoder,
-    Pair,
     read_image,
     read_mask,
     value_counts,
@@ -135,8 +135,9 @@ def spread(n: int, k: int) -> list[int]:
 
 def split_pairs(data_config: Any, split: str) -> tuple[list[Pair], list[str], str, Any]:
     """``(pairs, problems, mask_format, id_map)`` of a folder or CamVid split."""
-    from sfs_jax.data import class_table, split_name
-    from sfs_jax.data.sources import camvid_id_map, camvid_pairs, folder_pairs, parse_id_map
+    from sfs_jax.data import class_table, holdout, split_name
+    from sfs_jax.data.pairing import camvid_pairs, folder_pairs
+    from sfs_jax.data.sources import camvid_id_map, parse_id_map
 
     kind, name, root = data_config.source, split_name(data_config, split), data_config.root
     if kind == "camvid":
@@ -145,7 +146,8 @@ def split_pairs(data_config: Any, split: str) -> tuple[list[Pair], list[str], st
     if kind == "folder":
         pairs, problems = folder_pairs(
             root, name, image_dir=data_config.image_dir, mask_dir=data_config.mask_dir,
-            list_file=data_config.list_file, mask_suffix=data_config.mask_suffix)
+            list_file=data_config.list_file, mask_suffix=data_config.mask_suffix,
+            **holdout(data_config))
         id_map = parse_id_map(data_config.id_map, len(class_table(data_config)))
         return pairs, problems, data_config.mask_format, id_map
     raise ValueError(f"data.source must be synthetic|folder|camvid, got '{kind}'")
