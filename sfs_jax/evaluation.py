@@ -61,12 +61,19 @@ def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names
     cm_host = np.asarray(jax.device_get(confusion)).astype(np.int64)
     cm_host = cm_host if vmapped else cm_host[None]
     seconds = round(time.perf_counter() - start, 3)
+    traversable = _traversable_flags(config.data, class_names)
     summaries = []
     for s in range(num_seeds):
-        summary = metrics.summarize(cm_host[s], class_names)
+        summary = metrics.summarize(cm_host[s], class_names, traversable)
         summary.update(num_images=int(count), split=split, seconds=seconds)
         summaries.append(summary)
     return summaries, examples
+
+
+def _traversable_flags(data_config: Any, class_names: list[str]) -> list[bool] | None:
+    """The class table's ``traversable`` flags, when its names are those evaluated."""
+    table = data_lib.class_table(data_config)
+    return table.traversable.tolist() if list(table.names) == list(class_names) else None
 
 
 def evaluate_split(engine: Any, state: Any, config: Any, split: str, class_names: list[str], *,
@@ -114,4 +121,17 @@ def format_table(summary: Mapping[str, Any]) -> str:
     for name, value in iou.items():
         lines.append(f"{name:<{width}}  {percent(value, '7.2f')}")
     lines.append(f"{'mIoU':<{width}}  {percent(summary.get('miou'), '7.2f')}")
-    return "\n".join(lines)
+    return "\n".join(lines + traversability_lines(summary.get("traversability")))
+
+
+def traversability_lines(section: Mapping[str, Any] | None) -> list[str]:
+    """The safety figure for a terminal: of each non-traversable class's pixels, the share
+    predicted traversable, and of all of them."""
+    if not section:
+        return []
+    per_class = section.get("unsafe_per_class") or {}
+    width = max([len(n) for n in per_class] + [len("all non-traversable")])
+    lines = ["", f"{'predicted traversable':<{width}}  share (%), lower is safer"]
+    lines += [f"{name:<{width}}  {percent(v, '7.2f')}" for name, v in per_class.items()]
+    lines.append(f"{'all non-traversable':<{width}}  {percent(section.get('unsafe'), '7.2f')}")
+    return lines

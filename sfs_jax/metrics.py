@@ -62,10 +62,12 @@ def iou_from_confusion_jnp(cm: jax.Array) -> tuple[jax.Array, jax.Array]:
     return iou, jnp.nanmean(iou)
 
 
-def summarize(cm: np.ndarray | jax.Array, class_names: Sequence[str]) -> dict[str, Any]:
+def summarize(cm: np.ndarray | jax.Array, class_names: Sequence[str],
+              traversable: Sequence[bool] | None = None) -> dict[str, Any]:
     """A JSON-ready summary: ``{"miou", "iou": {name: iou}, "pixel_accuracy", "confusion"}``
 (``confusion[t][p]``: pixels of true class ``t`` predicted ``p``, class-table order, so that
-which classes are mistaken for which stays readable after the run).
+which classes are mistaken for which stays readable after the run), and with the class table's
+``traversable`` flags its ``"traversability"`` (:func:`traversability_confusion`).
 
     A class absent from both truth and prediction has no IoU: it is reported as ``None`` (JSON
     ``null``), never NaN, so the output is valid strict JSON. ``miou`` is ``None`` only when every
@@ -78,11 +80,48 @@ which classes are mistaken for which stays readable after the run).
         )
     iou, miou = iou_from_confusion(cm)
     total = cm.sum()
-    return {
+    out = {
         "miou": json_safe(miou),
         "iou": {name: json_safe(float(v)) for name, v in zip(class_names, iou, strict=True)},
         "pixel_accuracy": json_safe(float(np.trace(cm) / total) if total else float("nan")),
         "confusion": cm.tolist(),
+    }
+    if traversable is not None:
+        out["traversability"] = traversability_confusion(cm, class_names, traversable)
+    return out
+
+
+def _share(part: float, whole: float) -> float | None:
+    return float(part / whole) if whole else None
+
+
+def traversability_confusion(cm: np.ndarray | jax.Array, class_names: Sequence[str],
+                             traversable: Sequence[bool]) -> dict[str, Any]:
+    """How often the model calls drivable what is not, the number a robot's safety rests on.
+
+    ``unsafe``: the share of pixels of non-traversable classes (flag ``False`` in the class table:
+    stairs and walls, roads, non-traversable curbs) predicted as any traversable class;
+    ``unsafe_per_class`` the same per non-traversable class (``None`` where it has no pixel);
+    ``lost`` the converse, traversable ground predicted non-traversable (costs a detour, not a
+    fall). ``traversable`` names the classes that counted as drivable.
+    """
+    cm = np.asarray(cm, np.int64)
+    flags = np.asarray(traversable, bool)
+    if flags.shape != (len(class_names),) or cm.shape != (len(class_names),) * 2:
+        raise ValueError(f"{len(flags)} traversable flags and a confusion matrix of shape "
+                         f"{cm.shape} for {len(class_names)} classes")
+    hazard_rows = cm[~flags]
+    unsafe = hazard_rows[:, flags].sum(1)
+    ground_rows = cm[flags]
+    return {
+        "unsafe": _share(unsafe.sum(), hazard_rows.sum()),
+        "unsafe_per_class": {name: _share(u, row.sum()) for name, u, row in
+                             zip(np.asarray(class_names)[~flags].tolist(), unsafe, hazard_rows,
+                                 strict=True)},
+        "lost": _share(ground_rows[:, ~flags].sum(), ground_rows.sum()),
+        "non_traversable_pixels": int(hazard_rows.sum()),
+        "traversable_pixels": int(ground_rows.sum()),
+        "traversable": [n for n, f in zip(class_names, flags, strict=True) if f],
     }
 
 
@@ -111,11 +150,30 @@ def confusion_share(evaluation: Mapping[str, Any], truth: str, predicted: str) -
     return float(row[names.index(predicted)] / row.sum()) if row.sum() else None
 
 
+def traversability_of(evaluation: Mapping[str, Any],
+                      traversable: Sequence[bool] | None = None) -> dict[str, Any] | None:
+    """``eval.json``'s ``traversability`` section; for one written before it was kept, computed
+    from its confusion matrix with the class table's ``traversable`` flags (None without)."""
+    if evaluation.get("traversability") is not None:
+        return dict(evaluation["traversability"])
+    names, cm = labelled_confusion(evaluation)
+    if cm is None or traversable is None or len(traversable) != len(names):
+        return None
+    return traversability_confusion(cm, names, traversable)
+
+
 def metric_value(evaluation: Mapping[str, Any], metric: str) -> float | None:
-    """``'miou'``, a class name of ``eval.json``'s ``iou``, or ``'A→B'``: the share of class A's
-    pixels predicted B (:func:`confusion_share`). NaN / absent → None."""
+    """``'miou'``, a class name of ``eval.json``'s ``iou``, ``'A→B'``: the share of class A's
+    pixels predicted B (:func:`confusion_share`), or ``'unsafe'`` / ``'unsafe:CLASS'``: the
+    share of non-traversable pixels (of CLASS) predicted traversable
+    (:func:`traversability_confusion`). NaN / absent → None."""
     if "→" in metric:
         return confusion_share(evaluation, *metric.split("→", 1))
+    if metric == "unsafe" or metric.startswith("unsafe:"):
+        section = evaluation.get("traversability") or {}
+        _, _, cls = metric.partition(":")
+        v = section.get("unsafe") if not cls else (section.get("unsafe_per_class") or {}).get(cls)
+        return None if v is None else float(v)
     v = evaluation.get("miou") if metric == "miou" else (evaluation.get("iou") or {}).get(metric)
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return None

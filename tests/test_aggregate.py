@@ -127,3 +127,35 @@ def test_classes_follow_the_class_table_order(tmp_path):
     summary = agg.aggregate(tmp_path)
     assert summary.class_names == ("Non-traversable", "Asphalt road", "Non-traversable curb", "Zz")
     assert summary.groups[0].iou["Non-traversable curb"].mean == pytest.approx(75.0)
+
+
+def test_safety_table_from_stored_and_older_eval_files(tmp_path):
+    """Two seeds of one row: one eval.json with its traversability section, one written before
+    it (only the confusion matrix): both count, the older one through the table's flags."""
+    import numpy as np
+
+    from sfs_jax import classes, metrics
+
+    table = classes.SFS_CLASSES
+    names, curb = table.names, table.index("Non-traversable curb")
+    sidewalk = table.index("Sidewalk")
+    shares = []
+    for seed, wrong in enumerate((10, 30)):  # of 100 curb pixels, `wrong` called sidewalk
+        cm = np.diag(np.full(len(names), 100))
+        cm[curb, curb], cm[curb, sidewalk] = 100 - wrong, wrong
+        summary = metrics.summarize(cm, names, table.traversable)
+        shares.append(summary["traversability"]["unsafe"])
+        if seed == 1:
+            del summary["traversability"]
+        write_run(tmp_path, f"r/seed={seed}", {"seed": seed}, {**summary, "num_images": 1})
+    summary = agg.aggregate(tmp_path)
+    (group,) = summary.groups
+    assert group.unsafe_per_class["Non-traversable curb"].mean == pytest.approx(20.0)
+    assert group.unsafe_per_class["Non-traversable"].mean == pytest.approx(0.0)
+    assert group.unsafe.mean == pytest.approx(50 * sum(shares)) and group.unsafe.n == 2
+    md = (tmp_path / "summary.md").read_text()
+    assert "## Traversability" in md
+    assert "| all non-traversable | Non-traversable | Asphalt road | Non-traversable curb |" in md
+    assert "20.00 ± 14.14" in md.split("## Traversability")[1]
+    rows = list(csv.DictReader((tmp_path / "summary.csv").open()))
+    assert float(rows[0]["unsafe: Non-traversable curb mean (%)"]) == pytest.approx(20.0)

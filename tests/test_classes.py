@@ -105,3 +105,14 @@ def test_builtin_specs_and_direct_construction():
     with pytest.raises(ValueError, match="contiguous"):
         ClassTable("t", (ClassInfo(1, "a", (0, 0, 0), True),))
     assert SFS_CLASSES.index("Braille block") == 5
+
+
+def test_default_policy_agrees_with_the_sfs_traversable_flags():
+    """The safety figure of eval.json counts what the table flags non-traversable; the robot's
+    default policy forbids exactly those classes and allows (or treats with caution) the rest."""
+    from sfs_jax.deploy import traversability
+
+    policy = traversability.default_policy()
+    flags = dict(zip(SFS_CLASSES.names, SFS_CLASSES.traversable.tolist(), strict=True))
+    assert sorted(policy.not_traversable) == sorted(n for n, f in flags.items() if not f)
+    assert sorted(policy.traversable + policy.caution) == sorted(n for n, f in flags.items() if f)

@@ -11,7 +11,10 @@ from sfs_jax.metrics import (
     confusion_matrix,
     iou_from_confusion,
     iou_from_confusion_jnp,
+    metric_value,
     summarize,
+    traversability_confusion,
+    traversability_of,
 )
 from sfs_jax.timing import Timer, time_fn
 
@@ -98,3 +101,36 @@ def test_time_fn_and_timer_report_consistent_numbers():
     with Timer() as t:
         jax.block_until_ready(f(jnp.ones((8, 8))))
     assert t.seconds > 0.0
+
+
+def test_traversability_confusion_by_hand():
+    """Classes: 0 stairs (not traversable), 1 sidewalk, 2 curb (not traversable), 3 grass."""
+    names, flags = ["stairs", "sidewalk", "curb", "grass"], [False, True, False, True]
+    cm = np.array([[6, 3, 0, 1],   # 10 stair pixels: 3 + 1 called drivable
+                   [1, 8, 1, 0],   # 10 sidewalk pixels: 2 called not drivable
+                   [0, 1, 4, 0],   # 5 curb pixels: 1 called drivable
+                   [0, 0, 0, 5]])
+    out = traversability_confusion(cm, names, flags)
+    assert out["unsafe"] == pytest.approx(5 / 15)
+    assert out["unsafe_per_class"] == {"stairs": pytest.approx(0.4), "curb": pytest.approx(0.2)}
+    assert out["lost"] == pytest.approx(2 / 15)
+    assert out["non_traversable_pixels"] == 15 and out["traversable_pixels"] == 15
+    assert out["traversable"] == ["sidewalk", "grass"]
+    # Stored in a summary beside mIoU, read back by name, computed for older files.
+    summary = json.loads(json.dumps(summarize(cm, names, flags), allow_nan=False))
+    assert summary["traversability"] == json.loads(json.dumps(out))
+    assert metric_value(summary, "unsafe") == pytest.approx(1 / 3)
+    assert metric_value(summary, "unsafe:curb") == pytest.approx(0.2)
+    older = {k: v for k, v in summary.items() if k != "traversability"}
+    assert metric_value(older, "unsafe") is None and traversability_of(older) is None
+    assert traversability_of(older, flags)["unsafe"] == pytest.approx(1 / 3)
+    absent = traversability_confusion(np.diag([0, 3, 0, 2]), names, flags)
+    assert absent["unsafe"] is None and absent["unsafe_per_class"]["curb"] is None
+    with pytest.raises(ValueError, match="4 classes"):
+        traversability_confusion(cm, names, flags[:3])
+    from sfs_jax.evaluation import format_table
+
+    table = format_table(summary).splitlines()
+    assert "predicted traversable" in table[-4]
+    assert table[-3].split() == ["stairs", "40.00"] and table[-2].split() == ["curb", "20.00"]
+    assert table[-1].split()[-1] == "33.33"

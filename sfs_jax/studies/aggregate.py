@@ -5,7 +5,9 @@ Reads every finished run's ``eval.json`` and ``config.json``, groups the runs by
 next to ``sweep.json``:
 
 * ``summary.md``: the paper-style table, rows = groups ("BiSeNet / DCRM"), columns = n, mIoU and
-  every class IoU, as mean ± sample standard deviation (ddof=1) over seeds, in %; then every run;
+  every class IoU, as mean ± sample standard deviation (ddof=1) over seeds, in %; then the
+  safety table (non-traversable pixels predicted traversable, of all and of each such class:
+  :func:`sfs_jax.metrics.traversability_confusion`); then every run;
 * ``summary.csv``: the same numbers, one column per mean / std / n;
 * ``summary.png``: per-class IoU bars with ±1 std error bars (one panel per network when the sweep
   is a product, e.g. vanilla vs DCRM side by side).
@@ -33,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from sfs_jax import files
+from sfs_jax import files, metrics
 from sfs_jax.config import flatten
 from sfs_jax.run import NEUTRAL_KEYS
 from sfs_jax.studies.naming import abbreviations, format_value
@@ -73,6 +75,8 @@ class GroupSummary:
     runs: tuple[str, ...]  # finished runs in the group
     miou: Stat
     iou: dict[str, Stat]
+    unsafe: Stat = Stat(None, None, 0)  # non-traversable pixels predicted traversable
+    unsafe_per_class: dict[str, Stat] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +87,7 @@ class Summary:
     groups: tuple[GroupSummary, ...]
     results: tuple[RunResult, ...]
     split: str | None = None
+    hazard_classes: tuple[str, ...] = ()  # the non-traversable classes of the safety table
 
 
 def mean_std(values: Sequence[float | None], scale: float = 100.0) -> Stat:
@@ -140,6 +145,29 @@ def load_results(sweep_dir: str | Path, split: str | None = None
     return runs, {"name": sweep_dir.name, "group_by": None, "display": {}, "seed_key": "seed"}
 
 
+def _class_table(done: Sequence[RunResult]) -> Any:
+    """The runs' class table (their one ``data.classes``), None when they differ or it is gone."""
+    specs = {(r.config or {}).get("data.classes") for r in done} - {None}
+    if len(specs) != 1:
+        return None
+    from sfs_jax import classes
+
+    try:
+        return classes.get_class_table(specs.pop())
+    except (ValueError, OSError):  # a table file that moved
+        return None
+
+
+def traversability(result: RunResult, table: Any) -> dict[str, Any] | None:
+    """The run's safety figures: stored in its eval file, or (older files) computed from its
+    confusion matrix with the class table's ``traversable`` flags."""
+    names = list((result.eval or {}).get("iou") or {})
+    flags = None
+    if table is not None and all(n in table.names for n in names):
+        flags = [bool(table.traversable[table.index(n)]) for n in names]
+    return metrics.traversability_of(result.eval or {}, flags)
+
+
 def class_order(done: Sequence[RunResult]) -> tuple[str, ...]:
     """The classes in their table's index order (eval.json files written before the class-order
     fix store them sorted by name).
@@ -148,15 +176,8 @@ def class_order(done: Sequence[RunResult]) -> tuple[str, ...]:
     the eval files list them.
     """
     found = list(dict.fromkeys(c for r in done for c in (r.eval.get("iou") or {})))
-    specs = {(r.config or {}).get("data.classes") for r in done} - {None}
-    order: list[str] = []
-    if len(specs) == 1:
-        try:
-            from sfs_jax import classes
-
-            order = [n for n in classes.get_class_table(specs.pop()).names if n in found]
-        except (ValueError, OSError):  # a table file that moved: keep the eval order
-            order = []
+    table = _class_table(done)
+    order = [n for n in table.names if n in found] if table is not None else []
     return tuple(order + [n for n in found if n not in order])
 
 
@@ -207,20 +228,28 @@ def summarise(results: Sequence[RunResult], group_by: Sequence[str] | None = Non
         parts.setdefault(key, label)
         if r.eval is not None:
             order[key].append(r)
+    table = _class_table(done)
+    safety = {r.name: traversability(r, table) or {} for r in done}
+    hazards = tuple(dict.fromkeys(c for t in safety.values()
+                                  for c in t.get("unsafe_per_class") or {}))
     groups = []
     for key, members in order.items():
         if not members:
             continue
         iou = {c: mean_std([(m.eval.get("iou") or {}).get(c) for m in members])
                for c in class_names}
-        groups.append(GroupSummary(label=" / ".join(parts[key]), values=values[key],
-                                   parts=parts[key],
-                                   runs=tuple(m.name for m in members),
-                                   miou=mean_std([m.eval.get("miou") for m in members]), iou=iou))
+        per = [safety[m.name] for m in members]
+        groups.append(GroupSummary(
+            label=" / ".join(parts[key]), values=values[key], parts=parts[key],
+            runs=tuple(m.name for m in members),
+            miou=mean_std([m.eval.get("miou") for m in members]), iou=iou,
+            unsafe=mean_std([t.get("unsafe") for t in per]),
+            unsafe_per_class={c: mean_std([(t.get("unsafe_per_class") or {}).get(c)
+                                           for t in per]) for c in hazards}))
     splits = {r.eval.get("split") for r in done if r.eval.get("split")}
     return Summary(name=name, group_by=tuple(group_by or ()), class_names=class_names,
                    groups=tuple(groups), results=tuple(results),
-                   split=splits.pop() if len(splits) == 1 else None)
+                   split=splits.pop() if len(splits) == 1 else None, hazard_classes=hazards)
 
 
 # ----------------------------------------------------------------------------- files
@@ -238,11 +267,11 @@ def format_stat(stat: Stat, n_expected: int | None = None, digits: int = 2) -> s
     return text
 
 
-def _best(groups: Sequence[GroupSummary], get: Any) -> float | None:
+def _best(groups: Sequence[GroupSummary], get: Any, pick: Any = max) -> float | None:
     means = [get(g).mean for g in groups if get(g).mean is not None]
     if len(groups) < 2 or not means or min(means) == max(means):
         return None  # nothing to single out
-    return max(means)
+    return pick(means)
 
 
 def to_markdown(summary: Summary) -> str:
@@ -269,6 +298,7 @@ def to_markdown(summary: Summary) -> str:
             out.append("| " + " | ".join([g.label, str(n), *cells]) + " |")
     else:
         out.append("No run has finished yet.")
+    out += _safety_markdown(summary, head)
     out += ["", "## Runs", "", "| run | state | mIoU (%) | training (h) |", "|---|---|--:|--:|"]
     for r in summary.results:
         miou = (r.eval or {}).get("miou")
@@ -284,13 +314,36 @@ def to_markdown(summary: Summary) -> str:
     return "\n".join(out) + "\n"
 
 
+def _safety_markdown(summary: Summary, head: str) -> list[str]:
+    """The safety table: how often each group calls drivable what is not (lowest in bold)."""
+    if not summary.groups or all(g.unsafe.mean is None for g in summary.groups):
+        return []
+    columns = ["all non-traversable", *summary.hazard_classes]
+    getters = [lambda g: g.unsafe] + [lambda g, c=c: g.unsafe_per_class[c]
+                                      for c in summary.hazard_classes]
+    out = ["", "## Traversability", "",
+           "Non-traversable pixels predicted traversable (a robot would drive there), in % of "
+           "each class's pixels, mean ± std over seeds; lower is safer.", "",
+           "| " + " | ".join([head, "n", *columns]) + " |",
+           "|" + "---|" + "--:|" * (len(columns) + 1)]
+    lows = [_best(summary.groups, get, pick=min) for get in getters]
+    for g in summary.groups:
+        cells = []
+        for get, low in zip(getters, lows, strict=True):
+            text = format_stat(get(g), len(g.runs))
+            cells.append(f"**{text}**" if low is not None and get(g).mean == low else text)
+        out.append("| " + " | ".join([g.label, str(len(g.runs)), *cells]) + " |")
+    return out
+
+
 def to_csv(summary: Summary) -> str:
     """One row per group: label, the group_by values, n, then mean / std / n per metric (in %)."""
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    metrics = ["mIoU", *summary.class_names]
+    names = ["mIoU", *summary.class_names, "unsafe",
+             *[f"unsafe: {c}" for c in summary.hazard_classes]]
     header = ["group", *summary.group_by, "n"]
-    for m in metrics:
+    for m in names:
         header += [f"{m} mean (%)", f"{m} std (%)", f"{m} n"]
     writer.writerow(header)
 
@@ -300,7 +353,8 @@ def to_csv(summary: Summary) -> str:
     for g in summary.groups:
         row = [g.label, *[json.dumps(g.values.get(k)) if not isinstance(g.values.get(k), str)
                           else g.values.get(k) for k in summary.group_by], len(g.runs)]
-        for stat in [g.miou, *[g.iou[c] for c in summary.class_names]]:
+        for stat in [g.miou, *[g.iou[c] for c in summary.class_names], g.unsafe,
+                     *[g.unsafe_per_class[c] for c in summary.hazard_classes]]:
             row += [cell(stat.mean), cell(stat.std), stat.n]
         writer.writerow(row)
     return buf.getvalue()
