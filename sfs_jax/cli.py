@@ -17,6 +17,7 @@ from absl import flags
 from ml_collections import config_flags
 
 from sfs_jax import config as config_lib
+from sfs_jax import workdir_config
 
 # The schema module defines ``get_config()``: it is the default config file.
 DEFAULT_CONFIG_FILE = str(Path(config_lib.__file__).resolve())
@@ -80,6 +81,9 @@ def load_config(config_args: Sequence[str], default_file: str | None = None
                 else config_args[config_args.index(file_arg) + 1])
         if not Path(path.split(":", 1)[0]).is_file():
             raise ConfigArgError(f"config file not found: {path}")
+        if path.lower().endswith(".json"):  # a stored config: read as JSON, not run as Python
+            _check_json_config(path)
+            config_args = _with_file(config_args, f"{workdir_config.FILE}:{path}")
     argv = ["sfs_jax", *config_args]
     fv = flags.FlagValues()
     try:
@@ -89,7 +93,8 @@ def load_config(config_args: Sequence[str], default_file: str | None = None
                                         lock_config=True, sys_argv=argv)
         fv(argv)
         config = fv.config
-    except (flags.Error, AttributeError, KeyError, TypeError, ValueError, OSError) as e:
+    except (flags.Error, AttributeError, KeyError, TypeError, ValueError, OSError,
+            SyntaxError, NameError) as e:
         raise ConfigArgError(_describe(e, config_args)) from None
     if not isinstance(config, ml_collections.ConfigDict):
         raise ConfigArgError(f"config file {path} must return a ConfigDict from get_config()")
@@ -98,6 +103,30 @@ def load_config(config_args: Sequence[str], default_file: str | None = None
     except KeyError as e:
         raise ConfigArgError(f"config file {path}: {e.args[0]}") from None
     return config, path
+
+
+def _check_json_config(path: str) -> None:
+    """A JSON config that cannot be used is one error naming the file (config_flags would only
+    say that parsing failed)."""
+    try:
+        workdir_config.get_config(path)
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise ConfigArgError(str(e.args[0]) if e.args else str(e)) from None
+
+
+def _with_file(config_args: Sequence[str], path: str) -> list[str]:
+    """``config_args`` with the ``--config FILE`` argument replaced by ``--config=path``."""
+    out, skip = [], False
+    for i, arg in enumerate(config_args):
+        if skip:
+            skip = False
+            continue
+        if arg.split("=", 1)[0] == "--config":
+            out.append(f"--config={path}")
+            skip = "=" not in arg and i + 1 < len(config_args)
+        else:
+            out.append(arg)
+    return out
 
 
 def _describe(error: BaseException, config_args: Sequence[str]) -> str:

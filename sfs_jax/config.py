@@ -93,6 +93,13 @@ def base_config() -> ml_collections.ConfigDict:
     c.train.num_seeds = 1  # >1: train that many seeds at once in one compiled program
     c.train.seed_batching = "vmap"  # vmap (seeds batched into every kernel) | map (in turn)
     c.train.progress = True
+    # minutes this attempt may train (0 = no limit): then it stops at a step boundary with a
+    # checkpoint, and the same command continues it
+    c.train.max_minutes = 0.0
+    # raising train.steps on a run past its warm-up: continue (the decayed rate goes on to 0) |
+    # restart (a new warm-up + poly over the added steps); see sfs_jax/schedule.py
+    c.train.extend = ""
+    c.train.extensions = ()  # written by the trainer: 'STEP:STEPS_BEFORE:MODE' per extension
 
     c.parallel = ml_collections.ConfigDict()
     c.parallel.mode = "jit"  # jit | shard_map | pmap

@@ -20,7 +20,7 @@ import ml_collections
 import numpy as np
 
 from sfs_jax import checkpoint as checkpoint_lib
-from sfs_jax import classes, files, models, optim, parallel
+from sfs_jax import classes, files, models, optim, parallel, schedule
 from sfs_jax import config as config_lib
 from sfs_jax import data as data_lib
 from sfs_jax import seeds as seeds_lib
@@ -34,7 +34,8 @@ from sfs_jax.models import weights as weights_lib
 NEUTRAL_KEYS = frozenset({
     "data.root", "data.num_workers", "data.prefetch", "data.read_threads",
     "train.progress", "train.log_every", "train.eval_every", "train.checkpoint_every",
-    "train.keep", "eval.num_vis", "model.scratch_warning",
+    "train.keep", "train.max_minutes", "train.extend", "train.extensions", "eval.num_vis",
+    "model.scratch_warning",
 })
 
 
@@ -120,7 +121,7 @@ def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None 
     model = models.create_from_config(config.model, num_classes, axis_name=axis_name,
                                       dtype=compute_dtype(config.train),
                                       freeze_net=config.train.trainable == "dcrm")
-    tx = optim.make_optimizer(config.train)
+    tx = schedule.make_optimizer(config.train)
     seeds = [config.seed] if seeds is None else list(seeds)
     if abstract:
         config = config_lib.apply_overrides(config, {"model.pretrained": "", "model.init_from": ""})
@@ -170,19 +171,22 @@ def run_splits(config: ml_collections.ConfigDict) -> list[str]:
     return list(dict.fromkeys(["train", "val", str(config.eval.split)]))
 
 
-def preflight(config: ml_collections.ConfigDict, splits: Sequence[str] | None = None) -> None:
+def preflight(config: ml_collections.ConfigDict, splits: Sequence[str] | None = None
+              ) -> dict[str, int | None]:
     """Seconds, not hours: before anything compiles, every split the run will read exists and is
     non-empty, the class table loads, and a few masks of each split (spread over it) hold only
     known labels. Raises ``data.DatasetError`` / ``ValueError`` / ``FileNotFoundError`` naming
-    the split, file or key."""
+    the split, file or key. Returns the images per split (``None``: an unbounded stream)."""
     table = data_lib.class_table(config.data)
     num_classes = len(table)
+    sizes: dict[str, int | None] = {}
     for split in run_splits(config) if splits is None else splits:
         try:
             source = data_lib.build_source(config.data, split)
         except (data_lib.DatasetError, FileNotFoundError, ValueError) as e:
             raise type(e)(f"split '{split}' (needed by this run) cannot be read: {e}") from None
         n = len(source)
+        sizes[split] = None if getattr(source, "unbounded", False) else n
         if n == 0:
             raise data_lib.DatasetError(f"split '{split}' (needed by this run) has no images")
         for i in sorted({round(k * (n - 1) / max(PREFLIGHT_SAMPLES - 1, 1))
@@ -194,6 +198,7 @@ def preflight(config: ml_collections.ConfigDict, splits: Sequence[str] | None = 
                 raise data_lib.DatasetError(
                     f"split '{split}': mask of {item.get('name', i)} holds label(s) {bad[:8]} "
                     f"outside the {num_classes} classes of data.classes")
+    return sizes
 
 
 # ----------------------------------------------------------------------------- same experiment
@@ -238,7 +243,39 @@ def check_same_experiment(workdir: str | Path, config: ml_collections.ConfigDict
     diff = experiment_diff(old, config)
     if diff:
         raise ValueError(f"{workdir} holds a run with a different config ({'; '.join(diff)}); "
-                         "use a new --workdir or the same config to resume")
+                         f"use a new --workdir, or resume with only --workdir {workdir} "
+                         "(its config.json is used)")
+
+
+def extend_config(workdir: str | Path, config: ml_collections.ConfigDict
+                  ) -> tuple[ml_collections.ConfigDict, str | None]:
+    """``config`` with the stored run's ``train.extensions``, and the new entry when this start
+    raises ``train.steps`` (``None`` otherwise). Raising it on a run whose schedule has begun to
+    decay needs ``train.extend``; the refusal names both choices."""
+    schedule.check_mode(config.train.extend)
+    old = read_config_json(workdir)
+    if old is None:
+        return config, None
+    old_train = config_lib.from_dict(old).train
+    stored = tuple(old_train.extensions)
+    config = config_lib.apply_overrides(config, {"train.extensions": stored})
+    folder = Path(workdir) / "checkpoints"
+    steps = checkpoint_lib.Checkpointer(folder).all_steps() if folder.is_dir() else []
+    if config.train.steps <= old_train.steps or not steps:
+        return config, None
+    at, mode = max(steps), config.train.extend
+    if not mode:
+        if not stored and at <= old_train.warmup:  # still warming up: nothing has decayed
+            return config, None
+        raise ValueError(
+            f"{workdir} holds a run trained to step {at} of train.steps={old_train.steps}, past "
+            f"its warm-up: raising train.steps to {config.train.steps} changes the learning "
+            f"rate of every later step; say how to extend it: "
+            + schedule.describe_choice(at, old_train.steps, config.train.steps, old_train))
+    new = schedule.entry(at, old_train.steps, mode)
+    config = config_lib.apply_overrides(config, {"train.extensions": (*stored, new)})
+    schedule.lr_fn(config.train)  # a restart too short for its warm-up fails here
+    return config, new
 
 
 # ----------------------------------------------------------------------------- restoring

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -27,11 +28,13 @@ import numpy as np
 from tqdm import tqdm
 
 from sfs_jax import checkpoint as checkpoint_lib
-from sfs_jax import cli, evaluation, files, parallel, viz, workdir_lock
+from sfs_jax import cli, evaluation, files, parallel, schedule, viz, workdir_config, workdir_lock
 from sfs_jax import config as config_lib
 from sfs_jax import data as data_lib
 from sfs_jax import run as run_lib
 from sfs_jax import seeds as seeds_lib
+from sfs_jax.training import progress, signals, writers
+from sfs_jax.training.signals import EXIT_STOPPED, TrainingStopped  # noqa: F401 (API)
 
 clock = time.perf_counter  # what train_seconds is measured with (a test may stop it)
 
@@ -89,6 +92,9 @@ class _Group:
     # this one's; None when resumed from a checkpoint that did not record them.
     train_seconds: float | None = 0.0
     attempt_start: float = 0.0  # clock() when this attempt's first step began
+    postfix: str = ""  # the progress bar's loss / lr / speed of the last logged step
+    split_sizes: dict[str, int | None] = dataclasses.field(default_factory=dict)
+    extensions: list[str | None] = dataclasses.field(default_factory=list)  # new this start
 
     def seconds_trained(self) -> float | None:
         if self.train_seconds is None:
@@ -117,7 +123,10 @@ def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence
     workdirs = [Path(w) for w in workdirs]
     for c, w in zip(configs, workdirs, strict=True):
         run_lib.check_same_experiment(w, c)
-    run_lib.preflight(base)
+    extended = [run_lib.extend_config(w, c) for c, w in zip(configs, workdirs, strict=True)]
+    configs = [c for c, _ in extended]
+    base = configs[0]
+    sizes = run_lib.preflight(base)
     held = [checkpoint_lib.Checkpointer(w / "checkpoints").all_steps()
             if (w / "checkpoints").is_dir() else [] for w in workdirs]
     if any(held) and not all(held):
@@ -128,7 +137,8 @@ def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence
     ckpts = [checkpoint_lib.Checkpointer(w / "checkpoints", keep=base.train.keep)
              for w in workdirs]
     group = _Group(list(configs), workdirs, ckpts, is_main=jax.process_index() == 0,
-                   best=[-1.0] * len(configs), last_val=[None] * len(configs))
+                   best=[-1.0] * len(configs), last_val=[None] * len(configs),
+                   split_sizes=sizes, extensions=[e for _, e in extended])
     if group.is_main:
         for c, w in zip(configs, workdirs, strict=True):
             files.write_text_atomic(w / "config.json", config_lib.to_json(c))
@@ -177,20 +187,34 @@ class _Speed:
         return speed
 
 
+def _record_extensions(group: _Group) -> None:
+    """A metrics.jsonl row for an extension made by this start (``train.extend``)."""
+    for w, new in zip(group.workdirs, group.extensions, strict=False):
+        if new is not None:
+            at, before, mode = schedule.parse_extensions({"extensions": (new,)})[0]
+            files.append_jsonl(w / "metrics.jsonl", {"step": at, "extend": mode,
+                                                      "steps_before": before,
+                                                      "steps": int(group.base.train.steps)})
+            print(f"extending {w} from step {at}: train.steps {before} → "
+                  f"{group.base.train.steps}, schedule '{mode}'")
+
+
 def _log(group: _Group, metrics: dict, done: int, speed: float, bar: Any) -> None:
     host = jax.device_get(metrics)
     rows = [{k: float(np.asarray(v)[i] if group.vmapped else v) for k, v in host.items()}
             for i in range(len(group.configs))]
     seconds = group.seconds_trained()
+    if schedule.is_extended(group.base.train):  # the step logs the un-extended schedule's rate
+        lr = float(schedule.lr_fn(group.base.train)(done - 1))
+        rows = [dict(row, lr=lr) for row in rows]
     for i, row in enumerate(rows):
         row.update(step=done, images_per_s=speed)
         if seconds is not None:
             row["train_seconds"] = round(seconds, 1)
         if group.is_main:
             files.append_jsonl(group.workdirs[i] / "metrics.jsonl", row)
-            _scalars(group.writers[i], row, done)
-    bar.set_postfix(loss=f"{rows[0]['loss']:.3f}", lr=f"{rows[0]['lr']:.2e}",
-                    img_s=f"{speed:.1f}")
+            writers.scalars(group.writers[i], row, done)
+    group.postfix = f"loss={rows[0]['loss']:.3f}, lr={rows[0]['lr']:.2e}, img/s={speed:.1f}"
 
 
 def _validate(group: _Group, r: run_lib.Run, state: Any, done: int, bar: Any) -> None:
@@ -208,7 +232,7 @@ def _validate(group: _Group, r: run_lib.Run, state: Any, done: int, bar: Any) ->
             files.append_jsonl(group.workdirs[i] / "metrics.jsonl",
                                {"step": done, "val_miou": value,
                                 "val_iou": dict(summary.get("iou", {}))})
-            _scalars(group.writers[i], {"val_miou": value}, done)
+            writers.scalars(group.writers[i], {"val_miou": value}, done)
     bar.write(f"step {done}: val mIoU "
               + " ".join(f"{100 * v:.2f}%" for v in group.last_val if v is not None))
 
@@ -231,17 +255,24 @@ def _due(done: int, every: int, last: bool) -> bool:
     return last or done % every == 0
 
 
-def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int) -> Any:
-    """Steps ``start … train.steps``, logging, validating and saving on their cadences."""
+def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int,
+                 stop: signals.StopRequests | None = None) -> Any:
+    """Steps ``start … train.steps``, logging, validating and saving on their cadences; a stop
+    request (a signal, the time budget) ends them at a step boundary with a checkpoint."""
     tc, engine = group.base.train, r.engine
+    stop = stop or signals.StopRequests()
     step_keys = [jax.random.fold_in(jax.random.key(c.seed), 1) for c in group.configs]
     images_per_step = group.base.data.batch_size * len(group.configs)
     finite = jnp.array(True)
     bar = tqdm(total=tc.steps, initial=start, desc="train", unit="step",
+               bar_format=progress.BAR_FORMAT,
                disable=not (tc.progress and group.is_main), dynamic_ncols=True)
     iterators = [iter(loader) for loader in group.loaders]
     speed = _Speed(start)
+    pace = progress.Pace(start, tc.steps)
     group.attempt_start = clock()
+    if start < tc.steps and group.is_main:
+        _say(bar, "compiling the training step (the first step takes longer)…")
     try:
         for step in range(start, tc.steps):
             batches = [next(it) for it in iterators]
@@ -253,21 +284,59 @@ def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int) -> Any:
             finite = finite & jnp.all(jnp.isfinite(m["loss"]) & jnp.isfinite(m["grad_norm"]))
             done = step + 1
             last = done == tc.steps
+            if step == start:  # the compiled step has run: its time is compilation + one step
+                jax.block_until_ready(state)
+                first = pace.step_done(done)
+                if group.is_main:
+                    _say(bar, f"compiled and ran the first step in {first:.1f} s")
+            else:
+                pace.step_done(done)
             if _due(done, tc.log_every, last):
                 _log(group, m, done, speed.update(done, images_per_step), bar)
                 _guard(finite, done, group)
             if _due(done, tc.eval_every, last):
                 _validate(group, r, state, done, bar)
-            if _due(done, tc.checkpoint_every, last):
+            saved = _due(done, tc.checkpoint_every, last)
+            if saved:
                 _guard(finite, done, group)
                 _save(group, r, state, done)
             bar.update(1)
+            bar.set_postfix_str(", ".join(filter(None, [pace.postfix(), group.postfix])))
+            why = stop.reason(pace.seconds_per_step() or 0.0)
+            if why is not None:
+                _stop(group, r, state, done, finite, saved, why, stop)
         group.train_seconds, group.attempt_start = group.seconds_trained(), clock()
     finally:
         bar.close()
         for ck in group.ckpts:
             ck.wait()
     return state
+
+
+def _say(bar: Any, text: str) -> None:
+    """A line above the progress bar (stdout), or plain when the bar is off."""
+    if bar.disable:
+        print(text, flush=True)
+    else:
+        bar.write(text)
+
+
+def _stop(group: _Group, r: run_lib.Run, state: Any, done: int, finite: jax.Array, saved: bool,
+          why: str, stop: signals.StopRequests) -> None:
+    """Save step ``done`` (unless its checkpoint is already written) and raise TrainingStopped."""
+    if not saved:
+        _guard(finite, done, group)
+        _save(group, r, state, done)
+    for ck in group.ckpts:
+        ck.wait()
+    if stop.signum is None:
+        text = (f"stopped at step {done} of {group.base.train.steps}: train.max_minutes="
+                f"{group.base.train.max_minutes:g} reached, checkpoint saved; rerun the same "
+                "command to continue")
+    else:
+        text = (f"stopped at step {done}, checkpoint saved; rerun the same command to resume "
+                f"({why})")
+    raise TrainingStopped(done, stop.signum, text)
 
 
 def _final_eval(group: _Group, r: run_lib.Run, state: Any) -> list[dict]:
@@ -297,32 +366,34 @@ def run_many(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Pa
 
 def _run_locked(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path]
                 ) -> list[dict]:
+    with signals.StopRequests(float(configs[0].train.max_minutes)) as stop:
+        return _run_stoppable(configs, workdirs, stop)
+
+
+def _run_stoppable(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence[Path],
+                   stop: signals.StopRequests) -> list[dict]:
     group = _open_group(configs, workdirs)
     base = group.base
     r = run_lib.build_run(base, seeds=[c.seed for c in configs] if group.vmapped else None)
     state, start = _restore(group, r)
-    group.writers = [_tensorboard(w, start) for w in group.workdirs] if group.is_main else []
+    if group.is_main:
+        _record_extensions(group)
+        for line in progress.startup_lines(base, group.split_sizes, r.class_names,
+                                           r.engine.get_state(state).params, start,
+                                           num_seeds=len(configs)):
+            print(line, flush=True)
+    group.writers = [writers.tensorboard(w, start) for w in group.workdirs] if group.is_main else []
     try:
-        state = _train_steps(group, r, state, start)
+        state = _train_steps(group, r, state, start, stop)
     except BaseException:
-        _close_writers(group, quiet=True)  # what failed first is the error to report
+        # what failed first is the error to report
+        writers.close(group.writers, group.workdirs, quiet=True)
         raise
-    _close_writers(group, quiet=False)
+    writers.close(group.writers, group.workdirs, quiet=False)
     results = _final_eval(group, r, state)
     for ck in group.ckpts:
         ck.close()
     return results
-
-
-def _close_writers(group: _Group, quiet: bool) -> None:
-    for w, workdir in zip(group.writers, group.workdirs, strict=False):
-        if w is None:
-            continue
-        try:
-            w.close()
-        except OSError as e:
-            if not quiet:
-                raise files.WriteError(workdir / "tb", e) from e
 
 
 def _guard(finite: jax.Array, step: int, group: _Group) -> None:
@@ -345,39 +416,26 @@ def _guard(finite: jax.Array, step: int, group: _Group) -> None:
         f"{state}; metrics.jsonl holds the steps logged (try a lower train.lr)")
 
 
-def _tensorboard(workdir: Path, start: int) -> Any:
-    """A TensorBoard writer; on a restart over earlier events, ``purge_step`` makes TensorBoard
-    drop their steps after ``start`` (the resumed run logs them again)."""
-    try:
-        from tensorboardX import SummaryWriter
-    except ImportError:  # pragma: no cover - tensorboardX is a dependency
-        return None
-    tb = workdir / "tb"
-    earlier = tb.is_dir() and any(tb.glob("events.out.tfevents.*"))
-    return SummaryWriter(str(tb), purge_step=start + 1 if earlier else None)
-
-
-def _scalars(writer: Any, row: dict, step: int) -> None:
-    if writer is None:
-        return
-    for key, value in row.items():
-        if key != "step" and value is not None and np.isfinite(value):  # NaN: in metrics.jsonl
-            writer.add_scalar(key, value, step)
-    writer.flush()
-
-
 def _write_pictures(workdir: Path, result: dict, examples: list, table: Any) -> None:
     viz.write_eval_pictures(workdir / "plots", result, examples, table,
                             metrics_path=workdir / "metrics.jsonl")
 
 
 def parse_args(argv: Sequence[str]) -> tuple[ml_collections.ConfigDict, Path]:
-    """``--config FILE``, ``--config.a.b=v`` (or ``--config.a.b v``), ``--workdir DIR``."""
-    config, config_path, rest = cli.parse_config_args(argv)
+    """``--config FILE`` (Python or JSON), ``--config.a.b=v`` (or ``--config.a.b v``),
+    ``--workdir DIR``. Without ``--config`` a workdir that holds a run is resumed from its own
+    ``config.json`` (overrides apply on top of it and are checked like any resume)."""
+    config_args, rest = cli.split_config_args(argv)
     p = argparse.ArgumentParser(prog="python -m sfs_jax.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--workdir", help="run folder (default: workdirs/<config file name>)")
+    p.add_argument("--workdir", help="run folder (default: workdirs/<config file name>); "
+                                     "without --config, a run already there is resumed")
     args = p.parse_args(rest)
+    has_file = any(a.split("=", 1)[0] == "--config" for a in config_args)
+    stored = (workdir_config.stored_config_path(args.workdir)
+              if args.workdir and not has_file else None)
+    default_file = f"{workdir_config.FILE}:{args.workdir}" if stored else None
+    config, config_path = cli.load_config(config_args, default_file)
     workdir = args.workdir or str(Path("workdirs") / (Path(config_path.split(":")[0]).stem
                                                        if config_path else "default"))
     return config, Path(workdir)
@@ -389,6 +447,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         config, workdir = parse_args(sys.argv[1:] if argv is None else argv)
         parallel.initialize_distributed()
         result = run(config, workdir)
+    except TrainingStopped as e:
+        print(e, file=sys.stderr)
+        return e.exit_code
+    except KeyboardInterrupt:  # before the stop handlers are in place, or after training
+        print("interrupted", file=sys.stderr)
+        return signals.exit_code(signal.SIGINT)
     except (TrainingDiverged, data_lib.DatasetError, checkpoint_lib.CheckpointError,
             workdir_lock.WorkdirLocked, FileNotFoundError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
