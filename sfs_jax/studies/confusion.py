@@ -34,7 +34,7 @@ def row_shares(evaluation: Mapping[str, Any]) -> tuple[list[str], np.ndarray]:
     names, cm = labelled_confusion(evaluation)
     if cm is None:
         raise ValueError("no 'confusion' in the evaluation (older eval.json files lack it: "
-                         "python -m sfs_jax.evaluate writes it again)")
+                         "python -m sfs_jax.evaluate writes an eval_<split>.json with it)")
     sums = cm.sum(axis=1, keepdims=True)
     return names, np.divide(cm, sums, out=np.zeros_like(cm), where=sums > 0)
 

@@ -1,10 +1,16 @@
-"""Evaluation: full-resolution, single-scale confusion matrix accumulated on the device → IoU, mIoU.
+"""Evaluation of a trained workdir: single-scale, every frame scored at its own resolution →
+IoU per class, mIoU and the traversability safety figure.
 
-``python -m sfs_jax.evaluate --workdir DIR [--split val|test] [--checkpoint best|last|STEP]`` writes
-``eval.json`` in the workdir for the run's own evaluation split (``eval.split``, which the sweeps
-read), ``eval_<split>.json`` for any other split, or ``--out``, and prints the per-class IoU table.
-``--plots`` redraws the workdir's pictures for that split (``plots/class_iou.png``,
-``plots/predictions.png`` and the training curves; ``_<split>`` added for another split).
+``python -m sfs_jax.evaluate --workdir DIR [--split val|test] [--checkpoint best|last|STEP]``
+writes ``eval_<split>.json`` in the workdir (or ``--out``) and prints the per-class IoU table and
+the share of non-traversable pixels predicted traversable. It never touches ``eval.json``, the
+training's own result (with its ``train_seconds`` and checkpoint), which the sweeps read; its
+file records the checkpoint's step and, from ``metrics.jsonl``, the training seconds behind it.
+``data.eval_size`` (h, w), if the run set it, only shrinks the network's input: the predictions
+are resized back to each label's size before they are counted, and the file records both sizes
+(``input_size``, ``scored_sizes``). ``--plots`` redraws the workdir's pictures for that split
+(``plots/class_iou.png``, ``plots/predictions.png`` and the training curves; ``_<split>`` added
+for a split other than the run's own).
 """
 
 from __future__ import annotations
@@ -23,13 +29,13 @@ from sfs_jax import run as run_lib
 
 
 def _parse(argv: list[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m sfs_jax.evaluate", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m sfs_jax.evaluate", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--workdir", required=True, help="a training workdir (holds config.json)")
     p.add_argument("--split", default="val")
     p.add_argument("--checkpoint", default="best", help="best | last | STEP")
     p.add_argument("--num-images", type=int, default=0, help="0 = the whole split")
-    p.add_argument("--out", default="", help="output JSON (default: WORKDIR/eval.json for the "
-                   "run's own eval split, WORKDIR/eval_<split>.json for another split)")
+    p.add_argument("--out", default="", help="output JSON (default: WORKDIR/eval_<split>.json)")
     p.add_argument("--plots", action="store_true", help="redraw the plots for this split "
                    "(eval.num_vis examples spread over the split, with a class legend)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -37,10 +43,25 @@ def _parse(argv: list[str]) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
-def result_name(split: str, own_split: str) -> str:
-    """``eval.json`` for the run's own evaluation split (sweeps read it), ``eval_<split>.json``
-    for another, so that evaluating on test never overwrites the run's result."""
-    return "eval.json" if split == own_split else f"eval_{split}.json"
+def result_name(split: str) -> str:
+    """``eval_<split>.json``: evaluating never overwrites ``eval.json``, the training's result."""
+    return f"eval_{split}.json"
+
+
+def train_seconds_at(workdir: Path, step: int) -> float | None:
+    """The training seconds behind ``step`` (its ``metrics.jsonl`` row), None where unrecorded."""
+    seconds = None
+    path = workdir / "metrics.jsonl"
+    if not path.is_file():
+        return None
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except ValueError:  # a torn last line of a killed run
+            continue
+        if row.get("step") == step and row.get("train_seconds") is not None:
+            seconds = float(row["train_seconds"])
+    return seconds
 
 
 def evaluate_workdir(workdir: str | Path, *, split: str = "val", checkpoint: str = "best",
@@ -70,7 +91,8 @@ def _evaluate(workdir: Path, split: str, checkpoint: str, num_images: int,
         num_vis=int(run.config.eval.num_vis) if plots else 0, progress=progress)
     summary["checkpoint"] = checkpoint
     summary["step"] = int(jax.device_get(run.engine.get_state(run.state).step))
-    path = Path(out) if out else workdir / result_name(split, run.config.eval.split)
+    summary["train_seconds"] = train_seconds_at(workdir, summary["step"])
+    path = Path(out) if out else workdir / result_name(split)
     if jax.process_index() == 0:
         try:
             evaluation.write_result(path, summary)
@@ -90,6 +112,13 @@ def redraw_plots(workdir: Path, summary: dict[str, Any], examples: list, run: An
     metrics = workdir / "metrics.jsonl"
     return viz.write_eval_pictures(workdir / "plots", summary, examples, run.class_table,
                                    metrics_path=metrics if metrics.is_file() else None, tag=tag)
+
+
+def resolution_text(summary: dict[str, Any]) -> str:
+    """``480×640`` (or the sizes) the frames were scored at, and the network's input size."""
+    sizes = ", ".join(f"{h}×{w}" for h, w in summary.get("scored_sizes") or []) or "?"
+    size = summary.get("input_size")
+    return sizes + (f", the network seeing {size[0]}×{size[1]}" if size else "")
 
 
 @files.one_line_errors
@@ -114,7 +143,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(evaluation.format_table(summary))
     print(f"mIoU {100 * summary['miou']:.2f}% on {summary['num_images']} {args.split} images "
-          f"(checkpoint {args.checkpoint}, step {summary['step']}) → {out}")
+          f"scored at {resolution_text(summary)} (checkpoint {args.checkpoint}, step "
+          f"{summary['step']}) → {out}")
     return 0
 
 
