@@ -93,7 +93,7 @@ def workdir(tmp_path, monkeypatch):
     cfg = config(SMALL)
     (tmp_path / "config.json").write_text(config_lib.to_json(cfg))
     trained = {"miou": 0.5, "iou": {}, "num_images": 3, "step": 4, "checkpoint": "last",
-               "train_seconds": 12.5}
+               "train_seconds": 13.0}  # after the last row: the final validation and save
     (tmp_path / "eval.json").write_text(json.dumps(trained))
     (tmp_path / "metrics.jsonl").write_text(
         json.dumps({"step": 2, "loss": 1.0, "train_seconds": 6.0}) + "\n"
@@ -113,7 +113,9 @@ def test_evaluate_writes_its_own_file_and_keeps_what_training_recorded(workdir, 
                           "--num-images", "3"]) == 0
     assert (workdir / "eval.json").read_text() == before
     own = json.loads((workdir / "eval_val.json").read_text())
-    assert own["step"] == 4 and own["train_seconds"] == 12.5 and own["checkpoint"] == "last"
+    assert own["step"] == 4 and own["train_seconds"] == 13.0 and own["checkpoint"] == "last"
+    assert evaluate.train_seconds_at(workdir, 2) == 6.0  # an earlier step: its metrics row
+    assert evaluate.train_seconds_at(workdir, 3) is None
     assert own["input_size"] == list(SMALL) and own["scored_sizes"] == [list(FRAME)]
     assert set(own["traversability"]["unsafe_per_class"]) == {
         "Non-traversable", "Asphalt road", "Non-traversable curb"}

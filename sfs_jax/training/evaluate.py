@@ -49,7 +49,11 @@ def result_name(split: str) -> str:
 
 
 def train_seconds_at(workdir: Path, step: int) -> float | None:
-    """The training seconds behind ``step`` (its ``metrics.jsonl`` row), None where unrecorded."""
+    """The training seconds behind ``step``: what the training's ``eval.json`` recorded when it
+    is of that step, else that step's ``metrics.jsonl`` row; None where unrecorded."""
+    trained = files.read_json(workdir / "eval.json") if (workdir / "eval.json").is_file() else None
+    if trained and trained.get("step") == step and trained.get("train_seconds") is not None:
+        return float(trained["train_seconds"])
     seconds = None
     path = workdir / "metrics.jsonl"
     if not path.is_file():
