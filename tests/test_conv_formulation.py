@@ -19,6 +19,11 @@ CASES = [
     ((1, 3, 4, 6), (1, 3, 6, 5), (1, 1), (1, 1), ((0, 0), (1, 1))),  # asymmetric 1x3
     ((2, 4, 6, 8), (1, 1, 8, 16), (2, 2), (1, 1), ((0, 0), (0, 0))),  # 1x1 stride 2 shortcut
     ((2, 1, 1, 8), (1, 1, 8, 4), (1, 1), (1, 1), ((0, 0), (0, 0))),  # 1x1 on a global average
+    # Larger maps, >= 16 channels: per-tap dW with XLA's dx (stride 1) or col2im (stride 2).
+    ((1, 8, 10, 16), (3, 3, 16, 8), (1, 1), (1, 1), ((1, 1), (1, 1))),
+    ((1, 9, 9, 16), (3, 3, 16, 4), (1, 1), (2, 2), ((2, 2), (2, 2))),
+    ((1, 9, 11, 16), (3, 3, 16, 8), (2, 2), (1, 1), ((1, 1), (1, 1))),
+    ((2, 8, 9, 16), (3, 1, 16, 8), (1, 1), (1, 1), ((1, 1), (0, 0))),
 ]
 
 
@@ -27,7 +32,7 @@ def _xla(x, k, strides, dilation, padding):
                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
-@pytest.mark.parametrize("method", ["auto", "im2col"])
+@pytest.mark.parametrize("method", ["auto", "im2col", "matmul_vjp"])
 @pytest.mark.parametrize("case", CASES, ids=[str(c[0]) + str(c[1][:2]) for c in CASES])
 def test_conv2d_values_and_gradients_equal_xla(case, method):
     xs, ks, strides, dilation, padding = case
@@ -50,6 +55,26 @@ def test_conv2d_values_and_gradients_equal_xla(case, method):
     g_out = jax.grad(lambda x, k: jnp.vdot(ours(x, k), ct), argnums=(0, 1))(x, k)
     for a, b in zip(g_out, g_ref, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("backward", [("taps", "xla"), ("taps", "col2im"), ("cols", "xla"),
+                                      ("cols", "col2im")])
+def test_every_matmul_backward_equals_xla(backward, monkeypatch):
+    """Each (dW, dx) pair of the matmul VJP, forced on shapes that 'auto' would not give it."""
+    from sfs_jax.models import conv as conv_lib
+
+    monkeypatch.setattr(conv_lib, "choose_backward", lambda *a: backward)
+    for case in (CASES[1], CASES[2], CASES[4], CASES[-3]):
+        test_conv2d_values_and_gradients_equal_xla(case, "matmul_vjp")
+
+
+def test_choose_backward_by_shape():
+    from sfs_jax.models.conv import choose_backward
+
+    assert choose_backward((8, 32, 48, 64), (3, 3, 64, 64), (1, 1)) == ("taps", "xla")
+    assert choose_backward((8, 4, 6, 512), (3, 3, 512, 512), (1, 1)) == ("taps", "col2im")
+    assert choose_backward((8, 64, 96, 64), (3, 3, 64, 64), (2, 2)) == ("taps", "col2im")
+    assert choose_backward((8, 128, 192, 3), (7, 7, 3, 64), (2, 2)) == ("cols", "col2im")
 
 
 def test_choose_conv_by_shape():

@@ -1,25 +1,31 @@
-"""Our BiSeNet against the same BiSeNet V1 R18 in PyTorch, in one process, rounds rotating.
+"""Our BiSeNet against the same BiSeNet V1 R18 in PyTorch, each framework in its own process.
 
-``python -m sfs_jax.benchmarks.torch_compare [--rounds 10] [--cases train_4x64x96,...]``
+``python -m sfs_jax.benchmarks.torch_compare [--alternations 4] [--rounds 5] [--quick]``
 
-Cases (vanilla BiSeNet R18, 11 classes, random weights shared by both frameworks):
+JAX's and PyTorch's thread pools fight for the cores when both live in one process (each slowed
+the other by 15–50 % on a 2-core CPU), so every case is timed in fresh worker processes of one
+framework each, alternated A B A B (the order flips every alternation); a worker times its
+variants in rotating rounds and reports medians. The ratio ours / PyTorch is taken per
+alternation; the result is the median ratio and its range.
 
-- ``train_4x64x96`` / ``train_2x320x320``: one training step: forward in training mode (batch
-  statistics), OHEM cross-entropy (threshold 0.7, at least valid/16 pixels) on the main logits and
-  on both auxiliary heads, all upsampled bilinearly to the labels, backward, SGD with momentum 0.9
-  and weight decay 5e-4 on the conv kernels. Ours is ``step.train_step`` jitted with the state
-  donated (what the trainer runs); PyTorch's is ``zero_grad / forward / backward / step`` with the
-  reference implementation's ``OhemCELoss``.
+Cases (vanilla BiSeNet R18, 11 classes; the PyTorch worker initialises the same random weights
+with JAX, then times PyTorch alone):
+
+- ``train_BxHxW``: one training step: forward in training mode (batch statistics), OHEM
+  cross-entropy (threshold 0.7, at least valid/16 pixels) on the main logits and on both
+  auxiliary heads, all upsampled bilinearly to the labels, backward, SGD with momentum 0.9 and
+  weight decay 5e-4 on the conv kernels. Ours is ``step.train_step`` jitted with the state
+  donated (what the trainer runs); PyTorch's is ``zero_grad / forward / backward / step`` with
+  the reference implementation's ``OhemCELoss``.
 - ``eval_1x640x1280``: the inference forward (logits upsampled to the input size). Ours takes the
-  uint8 image (normalisation inside), PyTorch gets the normalised float tensor; PyTorch runs under
+  uint8 image (normalisation inside), PyTorch gets the normalised float tensor under
   ``torch.inference_mode()``.
+- ``dcrm_eval_1x640x1280`` / ``dcrm_train_8x128x192``: ours only, BiSeNet + DCRM (output
+  placement) against vanilla in one worker; the ratio is DCRM's overhead.
 
-Each round times every variant once, in an order that rotates from round to round, so that load
-from other processes falls on all of them alike; the figures are medians over rounds. With
-``--baseline`` our model is also timed with XLA's convolution everywhere (``conv_method('xla')``,
-what the package did before the shape-chosen convolution). The last printed line is one JSON
-object: per case the medians in ms and ``ratio`` = ours / PyTorch (below 1: ours is faster).
-PyTorch is optional: without it the module says so and exits with status 2.
+The last printed line is one JSON object: per case the workers' medians in ms, the ratio per
+alternation, its median and range. PyTorch is optional: without it the PyTorch cases are
+refused with a message and exit status 2.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import math
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -42,9 +49,13 @@ import numpy as np
 
 CASES = {
     "train_4x64x96": ("train", 4, 64, 96),
+    "train_8x128x192": ("train", 8, 128, 192),
     "train_2x320x320": ("train", 2, 320, 320),
     "eval_1x640x1280": ("eval", 1, 640, 1280),
+    "dcrm_eval_1x640x1280": ("dcrm_eval", 1, 640, 1280),
+    "dcrm_train_8x128x192": ("dcrm_train", 8, 128, 192),
 }
+QUICK_CASES = ("train_4x64x96", "dcrm_train_8x128x192")
 NUM_CLASSES = 11
 
 
@@ -176,89 +187,156 @@ def rotate_rounds(fns: dict[str, Callable[[], Any]], rounds: int, warmup: int = 
     return times
 
 
-def build_case(torch: Any, kind: str, b: int, h: int, w: int, *, baseline: bool
-               ) -> dict[str, Callable[[], Any]]:
+def _case_inputs(kind: str, b: int, h: int, w: int, dcrm: bool = False) -> tuple:
     from sfs_jax import models, optim
     from sfs_jax import step as step_lib
-    from sfs_jax.benchmarks import torch_bisenet
-    from sfs_jax.models.layers import normalize_images
 
     cfg = train_config()
+    cfg.model.dcrm.enabled = dcrm
     model = models.create_from_config(cfg.model, NUM_CLASSES)
-
     state = step_lib.create_train_state(jax.random.key(0), model,
                                         optim.make_optimizer(cfg.train), (1, h, w, 3))
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (b, h, w, 3), dtype=np.uint8)
     labels = rng.integers(0, NUM_CLASSES, (b, h, w)).astype(np.int32)
     labels[:, : h // 8] = 255  # some ignored pixels, as real masks have
+    return model, state, images, labels
+
+
+def _jax_fns(kind: str, b: int, h: int, w: int, dcrm: bool, method: str
+             ) -> Callable[[], Any]:
+    model, state, images, labels = _case_inputs(kind, b, h, w, dcrm)
+    if kind.endswith("train"):
+        batch = {"image": jnp.asarray(images), "label": jnp.asarray(labels)}
+        return jax_train_step(model, state, batch, method)
+    apply = lambda v, x: model.apply(v, x, train=False)
+    return jax_eval(apply, state.variables, jnp.asarray(images), method)
+
+
+def worker_fns(framework: str, case: str, baseline: bool = False
+               ) -> dict[str, Callable[[], Any]]:
+    """The closures one worker process times for ``case`` (one framework only)."""
+    kind, b, h, w = CASES[case]
+    if framework == "jax":
+        if kind.startswith("dcrm"):
+            return {"vanilla": _jax_fns(kind, b, h, w, False, "auto"),
+                    "dcrm": _jax_fns(kind, b, h, w, True, "auto")}
+        fns = {"jax": _jax_fns(kind, b, h, w, False, "auto")}
+        if baseline:
+            fns["jax_xla_conv"] = _jax_fns(kind, b, h, w, False, "xla")
+        return fns
+    torch = _import_torch()
+    from sfs_jax.benchmarks import torch_bisenet
+    from sfs_jax.models.layers import normalize_images
+
+    _, state, images, labels = _case_inputs(kind, b, h, w)
     net = torch_bisenet.build_bisenet(NUM_CLASSES, output="native" if kind == "train" else "full")
     torch_bisenet.load_flax_variables(net, state.variables)
     t_images = torch.from_numpy(np.array(normalize_images(jnp.asarray(images)))
                                 ).permute(0, 3, 1, 2).contiguous()
-    fns: dict[str, Callable[[], Any]] = {}
     if kind == "train":
-        batch = {"image": jnp.asarray(images), "label": jnp.asarray(labels)}
-        fns["jax"] = jax_train_step(model, state, batch)
-        if baseline:
-            fns["jax_xla_conv"] = jax_train_step(model, state, batch, "xla")
-        fns["torch"] = torch_train_step(torch, net, t_images,
-                                        torch.from_numpy(labels.astype(np.int64)))
-    else:
-        x = jnp.asarray(images)
-        apply = lambda v, x: model.apply(v, x, train=False)
-        fns["jax"] = jax_eval(apply, state.variables, x)
-        if baseline:
-            fns["jax_xla_conv"] = jax_eval(apply, state.variables, x, "xla")
-        fns["torch"] = torch_eval(torch, net, t_images)
-    return fns
+        return {"torch": torch_train_step(torch, net, t_images,
+                                          torch.from_numpy(labels.astype(np.int64)))}
+    return {"torch": torch_eval(torch, net, t_images)}
+
+
+def run_worker(framework: str, case: str, rounds: int, warmup: int, baseline: bool) -> dict:
+    """Time one case in this process: ``{variant: median ms}`` plus every round's ms."""
+    fns = worker_fns(framework, case, baseline)
+    times = rotate_rounds(fns, rounds, warmup)
+    return {"median_ms": {k: round(statistics.median(v), 2) for k, v in times.items()},
+            "ms": {k: [round(t, 1) for t in v] for k, v in times.items()}}
+
+
+def _spawn(framework: str, case: str, args: argparse.Namespace) -> dict:
+    cmd = [sys.executable, "-m", "sfs_jax.benchmarks.torch_compare", "--worker", framework,
+           "--cases", case, "--rounds", str(args.rounds), "--warmup", str(args.warmup)]
+    if args.baseline:
+        cmd.append("--baseline")
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:]
+        raise RuntimeError(f"{framework} worker for {case} failed: {' '.join(tail)}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def alternate(case: str, args: argparse.Namespace,
+              spawn: Callable[[str, str, argparse.Namespace], dict] = _spawn) -> dict:
+    """Alternate the case's workers A B, B A, …; the ratio per alternation, median and range."""
+    kind = CASES[case][0]
+    frameworks = ["jax"] if kind.startswith("dcrm") else ["jax", "torch"]
+    per_alt = []
+    for a in range(args.alternations):
+        order = frameworks if a % 2 == 0 else frameworks[::-1]
+        medians: dict[str, float] = {}
+        for fw in order:
+            medians.update(spawn(fw, case, args)["median_ms"])
+        per_alt.append(medians)
+    num, den = ("dcrm", "vanilla") if kind.startswith("dcrm") else ("jax", "torch")
+    ratios = [m[num] / m[den] for m in per_alt]
+    row = {"median_ms": {k: round(statistics.median(m[k] for m in per_alt), 1)
+                         for k in per_alt[0]},
+           "ms_per_alternation": per_alt, "ratios": [round(r, 3) for r in ratios],
+           "ratio": round(statistics.median(ratios), 3),
+           "ratio_range": [round(min(ratios), 3), round(max(ratios), 3)],
+           "ratio_is": f"{num} / {den}"}
+    if "jax_xla_conv" in per_alt[0]:
+        row["ratio_xla_conv"] = round(statistics.median(
+            m["jax_xla_conv"] / m["torch"] for m in per_alt), 3)
+    return row
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m sfs_jax.benchmarks.torch_compare",
                                 description=__doc__.split("\n")[0])
-    p.add_argument("--cases", default=",".join(CASES),
-                   help=f"comma-separated subset of {', '.join(CASES)}")
-    p.add_argument("--rounds", type=int, default=10)
+    p.add_argument("--cases", default=None,
+                   help=f"comma-separated subset of {', '.join(CASES)} (default: all)")
+    p.add_argument("--alternations", type=int, default=4,
+                   help="worker pairs per case, the order flipping each time")
+    p.add_argument("--rounds", type=int, default=5, help="timed rounds in each worker")
     p.add_argument("--warmup", type=int, default=1)
+    p.add_argument("--quick", action="store_true",
+                   help=f"CI-sized: cases {', '.join(QUICK_CASES)}, 2 alternations of 2 rounds")
     p.add_argument("--baseline", action="store_true",
-                   help="also time ours with XLA's convolution everywhere (before the fix)")
+                   help="also time ours with XLA's convolution everywhere")
+    p.add_argument("--worker", choices=("jax", "torch"), default=None, help=argparse.SUPPRESS)
     args = p.parse_args(list(argv))
-    args.cases = [c.strip() for c in args.cases.split(",") if c.strip()]
+    if args.quick:
+        args.cases = args.cases or ",".join(QUICK_CASES)
+        args.alternations, args.rounds = min(args.alternations, 2), min(args.rounds, 2)
+    args.cases = [c.strip() for c in (args.cases or ",".join(CASES)).split(",") if c.strip()]
     unknown = [c for c in args.cases if c not in CASES]
     if unknown or not args.cases:
         p.error(f"unknown case(s) {unknown} (known: {', '.join(CASES)})")
-    if args.rounds < 1 or args.warmup < 0:
-        p.error("--rounds must be >= 1 and --warmup >= 0")
+    if args.rounds < 1 or args.warmup < 0 or args.alternations < 1:
+        p.error("--rounds and --alternations must be >= 1 and --warmup >= 0")
     return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if args.worker:
+        print(json.dumps(run_worker(args.worker, args.cases[0], args.rounds, args.warmup,
+                                    args.baseline)))
+        return 0
+    needs_torch = any(not CASES[c][0].startswith("dcrm") for c in args.cases)
     torch = _import_torch()
-    if torch is None:
+    if needs_torch and torch is None:
         print("error: PyTorch is not installed; the comparison needs it "
               "(pip install torch, the CPU wheel is enough)", file=sys.stderr)
         return 2
     result: dict[str, Any] = {
-        "what": "BiSeNet R18 vs PyTorch BiSeNet V1 R18, same weights, rotating rounds",
-        "cpu": _cpu_name(), "cpus": os.cpu_count(), "jax": jax.__version__,
-        "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-        "rounds": args.rounds, "cases": {},
-    }
+        "what": "BiSeNet R18 vs PyTorch BiSeNet V1 R18, same weights, separate processes "
+                "alternated", "cpu": _cpu_name(), "cpus": os.cpu_count(), "jax": jax.__version__,
+        "torch": getattr(torch, "__version__", None), "alternations": args.alternations,
+        "rounds": args.rounds, "date": time.strftime("%Y-%m-%d"),
+        "load_average": os.getloadavg()[0], "cases": {}}
     for name in args.cases:
-        kind, b, h, w = CASES[name]
-        fns = build_case(torch, kind, b, h, w, baseline=args.baseline)
-        times = rotate_rounds(fns, args.rounds, args.warmup)
-        med = {k: statistics.median(v) for k, v in times.items()}
-        row = {"median_ms": {k: round(v, 2) for k, v in med.items()},
-               "ratio": round(med["jax"] / med["torch"], 3)}
-        for k in med:
-            if k not in ("jax", "torch"):
-                row[f"ratio_{k}"] = round(med[k] / med["torch"], 3)
+        row = alternate(name, args)
         result["cases"][name] = row
-        print(f"{name}: " + ", ".join(f"{k} {v:.1f} ms" for k, v in med.items())
-              + f"; ours / torch = {row['ratio']:.3f}", flush=True)
+        print(f"{name}: " + ", ".join(f"{k} {v:.1f} ms" for k, v in row["median_ms"].items())
+              + f"; {row['ratio_is']} = {row['ratio']:.3f} "
+              f"({row['ratio_range'][0]:.3f}–{row['ratio_range'][1]:.3f})", flush=True)
     result["ratios"] = {k: v["ratio"] for k, v in result["cases"].items()}
     print(json.dumps(result))
     return 0

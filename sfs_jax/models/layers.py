@@ -7,14 +7,18 @@ same ``axis_name`` (synchronised statistics across devices) and every upsampling
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-from jax import lax
+
+from sfs_jax.models.conv import CONV_METHODS, choose_conv, conv2d, conv_method
+
+__all__ = ["CONV_METHODS", "DTYPES", "IMAGENET_MEAN", "IMAGENET_STD", "Conv", "ConvBNReLU", "Dtype",
+           "adaptive_avg_pool", "batch_norm", "choose_conv", "conv", "conv2d", "conv_method",
+           "dtype_from_name", "normalize_images", "resize", "same_padding", "upsample_nearest"]
 
 Dtype = Any
 DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
@@ -81,91 +85,7 @@ def batch_norm(
     )
 
 
-# -- convolution: one module, the formulation chosen by shape -----------------------------------
-
-CONV_METHODS = ("auto", "xla", "im2col")
-_conv_method = ["auto"]
-
-
-@contextlib.contextmanager
-def conv_method(method: str) -> Iterator[None]:
-    """Force the formulation of every :class:`Conv` traced inside the block (benchmarks, tests).
-
-    ``'auto'`` (the default) picks by shape (:func:`choose_conv`); ``'xla'`` always uses
-    ``lax.conv_general_dilated`` (what ``flax.linen.Conv`` does); ``'im2col'`` uses shifted slices
-    and one matmul wherever it applies. The choice is made when a function is traced, so a
-    ``jax.jit`` function already compiled keeps the formulation it was traced with.
-    """
-    if method not in CONV_METHODS:
-        raise ValueError(f"conv method must be one of {CONV_METHODS}, got '{method}'")
-    previous = _conv_method[0]
-    _conv_method[0] = method
-    try:
-        yield
-    finally:
-        _conv_method[0] = previous
-
-
-def _conv_out(n: int, k: int, s: int, d: int, pad: tuple[int, int]) -> int:
-    return (n + pad[0] + pad[1] - d * (k - 1) - 1) // s + 1
-
-
-def choose_conv(x_shape: Sequence[int], kernel_shape: Sequence[int], strides: Sequence[int],
-                padding: Sequence[tuple[int, int]], groups: int = 1,
-                dilation: Sequence[int] = (1, 1)) -> str:
-    """``'dot'`` | ``'im2col'`` | ``'xla'``: how :func:`conv2d` computes a conv of this shape.
-
-    XLA's CPU convolution is pathological on maps smaller than the kernel: a 3×3 512→512 conv on
-    a 4×2×3×512 map (ResNet-18's last stage at 64×96 input) took 190–450 ms forward and 0.7–0.9 s
-    forward + backward on a 2-core Xeon, against 3–11 ms as one matmul over the nine shifted
-    copies of the input (im2col). From 3×3 maps up the two are within noise of each other, and on
-    large maps XLA's own convolution is faster (the im2col copy costs memory traffic), so im2col
-    is used only where an output side is 1 or 2 pixels. 1×1 convolutions are plain matmuls.
-    """
-    kh, kw = int(kernel_shape[0]), int(kernel_shape[1])
-    method = _conv_method[0]
-    if groups != 1 or len(x_shape) != 4 or method == "xla":
-        return "xla"
-    if kh == kw == 1 and all(tuple(p) == (0, 0) for p in padding):
-        return "dot"
-    if method == "im2col":
-        return "im2col"
-    ho = _conv_out(int(x_shape[1]), kh, int(strides[0]), int(dilation[0]), tuple(padding[0]))
-    wo = _conv_out(int(x_shape[2]), kw, int(strides[1]), int(dilation[1]), tuple(padding[1]))
-    return "im2col" if min(ho, wo) <= 2 else "xla"
-
-
-def conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1),
-           padding: Sequence[tuple[int, int]] = ((0, 0), (0, 0)),
-           dilation: Sequence[int] = (1, 1), groups: int = 1) -> jax.Array:
-    """NHWC × HWIO convolution, equal to ``lax.conv_general_dilated`` with explicit ``padding``.
-
-    The formulation is picked by :func:`choose_conv` (an XLA convolution, a matmul for 1×1, or
-    im2col: the ``kh·kw`` strided slices of the padded input concatenated on the channel axis
-    and contracted with the kernel reshaped to ``(kh·kw·Cin) × Cout``). All three are the same
-    sum in a different order (tests: values and gradients within float32 rounding).
-    """
-    sh, sw = (int(s) for s in strides)
-    dh, dw = (int(d) for d in dilation)
-    padding = tuple((int(lo), int(hi)) for lo, hi in padding)
-    kh, kw, ci, co = kernel.shape
-    method = choose_conv(x.shape, kernel.shape, (sh, sw), padding, groups, (dh, dw))
-    if method == "xla":
-        return lax.conv_general_dilated(x, kernel, (sh, sw), padding, rhs_dilation=(dh, dw),
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"),
-                                        feature_group_count=groups)
-    b, h, w, _ = x.shape
-    ho = _conv_out(h, kh, sh, dh, padding[0])
-    wo = _conv_out(w, kw, sw, dw, padding[1])
-    if any(padding[0]) or any(padding[1]):
-        x = jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
-    taps = [lax.slice(x, (0, i * dh, j * dw, 0),
-                      (b, i * dh + (ho - 1) * sh + 1, j * dw + (wo - 1) * sw + 1, ci),
-                      (1, sh, sw, 1))
-            for i in range(kh) for j in range(kw)]
-    cols = taps[0] if len(taps) == 1 else jnp.concatenate(taps, axis=-1)
-    return lax.dot_general(cols, kernel.reshape(kh * kw * ci, co), (((3,), (0,)), ((), ())))
-
+# -- convolution: one module, the formulation chosen by shape (models/conv.py) ------------------
 
 class Conv(nn.Module):
     """A 2-D convolution with ``flax.linen.Conv``'s parameters (``kernel`` HWIO, ``bias``), names

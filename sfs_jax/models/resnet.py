@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from sfs_jax.models.layers import Dtype, batch_norm, conv
+from sfs_jax.models.pool import max_pool
 
 #: Blocks per stage of the BasicBlock ResNets.
 STAGES: dict[int, tuple[int, int, int, int]] = {18: (2, 2, 2, 2), 34: (3, 4, 6, 3)}
@@ -83,8 +84,7 @@ class ResNet(nn.Module):
         x = conv(64, 7, 2, dtype=self.dtype, kernel_init=_KAIMING_FAN_OUT, name="conv1")(x)
         x = batch_norm(train, self.axis_name, self.dtype, name="bn1")(x)
         x = nn.relu(x)
-        # Keyword arguments on purpose: jax2onnx patches nn.max_pool and expects them.
-        x = nn.max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
+        x = max_pool(x, window_shape=(3, 3), strides=(2, 2), padding=((1, 1), (1, 1)))
         out: dict[str, jax.Array] = {}
         for stage, (blocks, width, stride) in enumerate(
             zip(STAGES[self.depth], WIDTHS, STRIDES, strict=True), start=1

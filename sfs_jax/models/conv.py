@@ -1,0 +1,248 @@
+"""2-D convolution formulations, chosen by shape, with a matmul backward pass.
+
+XLA's CPU convolution is close to PyTorch's in the forward pass, but its backward convolutions
+(the input and the weight gradient) are not: they were most of a BiSeNet training step's gap to
+PyTorch on a 2-core CPU, while XLA's float32 matmul runs as fast as PyTorch's. So every ungrouped
+convolution here has a hand-written VJP made of matmuls:
+
+- weight gradient ``dW = colsᵀ · dy`` (``cols``: the ``kh·kw`` strided slices of the padded input,
+  concatenated on the channel axis — im2col, rebuilt in the backward pass instead of kept alive);
+- input gradient ``dx = col2im(dy · Wᵀ)``: the same slices scattered back (each one padded into
+  place, strides as interior padding, then summed), or for large maps XLA's own transposed
+  convolution where that is faster (:func:`choose_input_grad`).
+
+The forward pass stays XLA's convolution except where an output side is 1 or 2 pixels, where XLA
+is pathological and one im2col matmul is 20–60× faster. 1×1 convolutions are plain matmuls.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+from collections.abc import Iterator, Sequence
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+Pads = tuple[tuple[int, int], tuple[int, int]]
+
+CONV_METHODS = ("auto", "xla", "im2col", "matmul_vjp")
+_conv_method = ["auto"]
+_recorders: list[list[tuple]] = []
+
+
+@contextlib.contextmanager
+def conv_method(method: str) -> Iterator[None]:
+    """Force the formulation of every convolution traced inside the block (benchmarks, tests).
+
+    ``'auto'`` (the default) is XLA's forward where it is fast, im2col where an output side is
+    ≤ 2, and the matmul backward everywhere; ``'xla'`` is ``lax.conv_general_dilated`` forward
+    and backward (what ``flax.linen.Conv`` does); ``'im2col'`` is the im2col forward with the
+    gradients autodiff derives from it; ``'matmul_vjp'`` is im2col forward with the matmul
+    backward. The choice is made at trace time: a compiled function keeps its formulation.
+    """
+    if method not in CONV_METHODS:
+        raise ValueError(f"conv method must be one of {CONV_METHODS}, got '{method}'")
+    previous = _conv_method[0]
+    _conv_method[0] = method
+    try:
+        yield
+    finally:
+        _conv_method[0] = previous
+
+
+@contextlib.contextmanager
+def record_convs() -> Iterator[list[tuple]]:
+    """Collect ``(x_shape, kernel_shape, strides, padding, dilation, groups)`` of every
+    convolution traced inside the block (the per-shape benchmark reads a network's convs so)."""
+    found: list[tuple] = []
+    _recorders.append(found)
+    try:
+        yield found
+    finally:
+        _recorders.remove(found)
+
+
+def conv_out(n: int, k: int, s: int, d: int, pad: tuple[int, int]) -> int:
+    """Output length of a convolution along one axis."""
+    return (n + pad[0] + pad[1] - d * (k - 1) - 1) // s + 1
+
+
+def choose_conv(x_shape: Sequence[int], kernel_shape: Sequence[int], strides: Sequence[int],
+                padding: Sequence[tuple[int, int]], groups: int = 1,
+                dilation: Sequence[int] = (1, 1)) -> str:
+    """The forward formulation: ``'dot'`` (1×1), ``'im2col'`` or ``'xla'``.
+
+    XLA's CPU convolution is pathological on maps smaller than the kernel: a 3×3 512→512 conv on
+    a 4×2×3×512 map took 190–450 ms forward against 3–11 ms as one im2col matmul on a 2-core
+    Xeon; from 3×3 outputs up the two are within noise, and on large maps XLA's own forward is
+    faster (the im2col copy costs memory traffic). Grouped convolutions always use XLA's.
+    """
+    kh, kw = int(kernel_shape[0]), int(kernel_shape[1])
+    method = _conv_method[0]
+    if groups != 1 or len(x_shape) != 4 or method == "xla":
+        return "xla"
+    if kh == kw == 1 and all(tuple(p) == (0, 0) for p in padding):
+        return "dot"
+    if method in ("im2col", "matmul_vjp"):
+        return "im2col"
+    ho = conv_out(int(x_shape[1]), kh, int(strides[0]), int(dilation[0]), tuple(padding[0]))
+    wo = conv_out(int(x_shape[2]), kw, int(strides[1]), int(dilation[1]), tuple(padding[1]))
+    return "im2col" if min(ho, wo) <= 2 else "xla"
+
+
+def choose_backward(x_shape: Sequence[int], kernel_shape: Sequence[int],
+                    strides: Sequence[int]) -> tuple[str, str]:
+    """How the matmul VJP computes ``(dW, dx)``: dW by ``'taps'`` (one matmul per kernel tap
+    against the transposed output gradient, no im2col copy) or ``'cols'`` (one matmul over the
+    im2col matrix); dx by ``'xla'`` (XLA's transposed convolution) or ``'col2im'``.
+
+    Measured per shape at BiSeNet's training sizes (``python -m sfs_jax.benchmarks.conv_grads``,
+    docs/BENCHMARKS.md): per-tap dW was the fastest dW on every shape but the 3-channel stem,
+    where 49 thin matmuls lose to one over the im2col matrix; XLA's transposed convolution was
+    the fastest dx at stride 1 on maps from 8 pixels a side up (up to 1.7× faster than XLA's own
+    backward on 3×3 256→256 at 8×16×24), col2im on smaller maps and at stride 2.
+    """
+    kh, kw, ci, _ = (int(s) for s in kernel_shape)
+    ho, wo = int(x_shape[1]) // int(strides[0]), int(x_shape[2]) // int(strides[1])
+    dw = "cols" if ci < 16 else "taps"
+    stride1 = tuple(int(s) for s in strides) == (1, 1)
+    dx = "xla" if stride1 and kh * kw > 1 and min(ho, wo) >= 8 else "col2im"
+    return dw, dx
+
+
+def _pad_input(x: jax.Array, padding: Pads) -> jax.Array:
+    if any(padding[0]) or any(padding[1]):
+        return jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
+    return x
+
+
+def im2col(x: jax.Array, ksize: tuple[int, int], strides: tuple[int, int],
+           dilation: tuple[int, int], padding: Pads) -> jax.Array:
+    """``[B, Ho, Wo, kh·kw·Ci]``: the strided slices of the padded input, tap-major."""
+    kh, kw = ksize
+    (sh, sw), (dh, dw) = strides, dilation
+    b, h, w, ci = x.shape
+    ho = conv_out(h, kh, sh, dh, padding[0])
+    wo = conv_out(w, kw, sw, dw, padding[1])
+    x = _pad_input(x, padding)
+    taps = [lax.slice(x, (0, i * dh, j * dw, 0),
+                      (b, i * dh + (ho - 1) * sh + 1, j * dw + (wo - 1) * sw + 1, ci),
+                      (1, sh, sw, 1))
+            for i in range(kh) for j in range(kw)]
+    return taps[0] if len(taps) == 1 else jnp.concatenate(taps, axis=-1)
+
+
+def col2im(dcols: jax.Array, x_shape: Sequence[int], ksize: tuple[int, int],
+           strides: tuple[int, int], dilation: tuple[int, int], padding: Pads) -> jax.Array:
+    """The transpose of :func:`im2col`: each tap's slice padded back into place, summed."""
+    kh, kw = ksize
+    (sh, sw), (dh, dw) = strides, dilation
+    b, h, w, ci = (int(s) for s in x_shape)
+    hp, wp = h + sum(padding[0]), w + sum(padding[1])
+    _, ho, wo, _ = dcols.shape
+    zero = jnp.zeros((), dcols.dtype)
+    total = None
+    for t, (i, j) in enumerate((i, j) for i in range(kh) for j in range(kw)):
+        piece = dcols[..., t * ci:(t + 1) * ci]
+        top, left = i * dh, j * dw
+        placed = lax.pad(piece, zero, ((0, 0, 0),
+                                       (top, hp - top - (ho - 1) * sh - 1, sh - 1),
+                                       (left, wp - left - (wo - 1) * sw - 1, sw - 1),
+                                       (0, 0, 0)))
+        total = placed if total is None else total + placed
+    return total[:, padding[0][0]:padding[0][0] + h, padding[1][0]:padding[1][0] + w, :]
+
+
+def _xla_conv(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: Pads,
+              dilation: tuple[int, int], groups: int = 1) -> jax.Array:
+    return lax.conv_general_dilated(x, kernel, strides, padding, rhs_dilation=dilation,
+                                    dimension_numbers=("NHWC", "HWIO", "NHWC"),
+                                    feature_group_count=groups)
+
+
+def weight_grad_taps(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
+                     strides: tuple[int, int], dilation: tuple[int, int], padding: Pads
+                     ) -> jax.Array:
+    """``dW`` (HWIO) as one ``dyᵀ · x_tap`` matmul per tap: ``dyᵀ`` is transposed once and each
+    strided slice of the input is read in place, so no im2col matrix is built or transposed."""
+    kh, kw = ksize
+    (sh, sw), (dh, dw) = strides, dilation
+    b, _, _, ci = x.shape
+    _, ho, wo, co = dy.shape
+    dyt = dy.reshape(b * ho * wo, co).T
+    xp = _pad_input(x, padding)
+    grads = []
+    for i in range(kh):
+        for j in range(kw):
+            tap = lax.slice(xp, (0, i * dh, j * dw, 0),
+                            (b, i * dh + (ho - 1) * sh + 1, j * dw + (wo - 1) * sw + 1, ci),
+                            (1, sh, sw, 1))
+            grads.append(dyt @ tap.reshape(b * ho * wo, ci))
+    return jnp.stack(grads).transpose(0, 2, 1).reshape(kh, kw, ci, co)
+
+
+def _matmul(cols: jax.Array, kernel2d: jax.Array) -> jax.Array:
+    return lax.dot_general(cols, kernel2d, (((3,), (0,)), ((), ())))
+
+
+def _forward(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: Pads,
+             dilation: tuple[int, int], method: str) -> jax.Array:
+    kh, kw, ci, co = kernel.shape
+    if method == "xla":
+        return _xla_conv(x, kernel, strides, padding, dilation)
+    cols = im2col(x, (kh, kw), strides, dilation, padding)
+    return _matmul(cols, kernel.reshape(kh * kw * ci, co))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _conv_matmul_vjp(x: jax.Array, kernel: jax.Array, strides: tuple[int, int],
+                     padding: Pads, dilation: tuple[int, int], method: str) -> jax.Array:
+    return _forward(x, kernel, strides, padding, dilation, method)
+
+
+def _vjp_fwd(x, kernel, strides, padding, dilation, method):
+    return _forward(x, kernel, strides, padding, dilation, method), (x, kernel)
+
+
+def _vjp_bwd(strides, padding, dilation, method, residuals, dy):
+    x, kernel = residuals
+    kh, kw, ci, co = kernel.shape
+    dw_method, dx_method = choose_backward(x.shape, kernel.shape, strides)
+    if dw_method == "taps":
+        dw = weight_grad_taps(x, dy, (kh, kw), strides, dilation, padding)
+    else:
+        cols = im2col(x, (kh, kw), strides, dilation, padding)
+        dw = lax.dot_general(cols, dy, (((0, 1, 2), (0, 1, 2)), ((), ())))
+    dw = dw.reshape(kernel.shape).astype(kernel.dtype)
+    if dx_method == "xla":
+        _, pullback = jax.vjp(lambda x: _xla_conv(x, kernel, strides, padding, dilation), x)
+        (dx,) = pullback(dy)
+    else:
+        dcols = lax.dot_general(dy, kernel.reshape(kh * kw * ci, co), (((3,), (1,)), ((), ())))
+        dx = col2im(dcols, x.shape, (kh, kw), strides, dilation, padding)
+    return dx.astype(x.dtype), dw
+
+
+_conv_matmul_vjp.defvjp(_vjp_fwd, _vjp_bwd)
+
+
+def conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1),
+           padding: Sequence[tuple[int, int]] = ((0, 0), (0, 0)),
+           dilation: Sequence[int] = (1, 1), groups: int = 1) -> jax.Array:
+    """NHWC × HWIO convolution, equal to ``lax.conv_general_dilated`` with explicit ``padding``
+    in values and gradients (within float32 rounding: the same sums in another order)."""
+    strides = (int(strides[0]), int(strides[1]))
+    dilation = (int(dilation[0]), int(dilation[1]))
+    padding = tuple((int(lo), int(hi)) for lo, hi in padding)
+    for found in _recorders:
+        found.append((tuple(x.shape), tuple(kernel.shape), strides, padding, dilation, groups))
+    method = _conv_method[0]
+    forward = choose_conv(x.shape, kernel.shape, strides, padding, groups, dilation)
+    if method == "xla" or groups != 1 or x.ndim != 4:
+        return _xla_conv(x, kernel, strides, padding, dilation, groups)
+    if method == "im2col":
+        return _forward(x, kernel, strides, padding, dilation, "im2col")
+    return _conv_matmul_vjp(x, kernel, strides, padding, dilation,
+                            "xla" if forward == "xla" else "im2col")
