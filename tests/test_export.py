@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -14,7 +15,7 @@ import textwrap
 import jax
 import numpy as np
 import pytest
-from _fixtures import scenes, tiny_predictor, tiny_workdir
+from _fixtures import SIZE, scenes, tiny_predictor, tiny_workdir
 from jax import lax
 
 from sfs_jax.deploy import artifact, onnx
@@ -24,11 +25,8 @@ from sfs_jax.deploy.predictor import Predictor
 H, W = 45, 61
 
 
-@pytest.fixture(scope="module")
-def sharpened():
-    """The tiny model with a non-identity DCRM and a confident head, so that the export is
-    compared on a working refinement path and on scores far from uniform."""
-    p = tiny_predictor()
+def _sharp_variables(p):
+    """The tiny model's variables with a non-identity DCRM and a confident head."""
     rng = np.random.default_rng(0)
 
     def change(path, x):
@@ -40,7 +38,15 @@ def sharpened():
             return 30.0 * x
         return x
 
-    variables = jax.tree_util.tree_map_with_path(change, jax.device_get(p.variables))
+    return jax.tree_util.tree_map_with_path(change, jax.device_get(p.variables))
+
+
+@pytest.fixture(scope="module")
+def sharpened():
+    """The tiny model with a non-identity DCRM and a confident head, so that the export is
+    compared on a working refinement path and on scores far from uniform."""
+    p = tiny_predictor()
+    variables = _sharp_variables(p)
     fn = artifact.inference_function(p.model, variables)
     images = scenes(2, size=(H, W))[0]
     reference = jax.device_get(jax.jit(fn)(images[:1]))
@@ -204,6 +210,54 @@ def test_cli_export_at_640x1280(tmp_path, capsys):
     scores, ids = onnx.OnnxRunner(report["onnx"])(images)
     assert scores.shape == (1, 640, 1280, 11)
     assert_same_as_model(_direct_reference(images), scores, ids)
+
+
+def test_onnx_applies_the_runs_resize_and_answers_like_predict(sharpened, tmp_path):
+    """A run evaluated at the training size (32×48), exported for 45×61 frames: the ONNX model
+    resizes as ``predict`` does and gives its ids; without the resize they would differ."""
+    pytest.importorskip("jax2onnx")
+    pytest.importorskip("onnxruntime")
+    p, _, images, _ = sharpened
+    variables = _sharp_variables(p)
+    at_eval = Predictor(p.model, variables, p.class_table, resize_to=SIZE)
+    spec = artifact.input_spec(H, W, 1)
+    meta = artifact.sidecar(spec.shape, p.class_table, fmt="onnx",
+                            info={"preprocessing": artifact.preprocessing((H, W), SIZE)})
+    path = onnx.export_onnx(at_eval.export_function(), spec, tmp_path / "m.onnx", meta)
+    runner = onnx.OnnxRunner(path)
+    as_is = Predictor(p.model, variables, p.class_table)
+    for image in images:
+        ids = at_eval.predict(image)
+        assert np.mean(runner(image[None])[1][0] == ids) >= 0.999
+        assert np.mean(as_is.predict(image) == ids) < 0.99  # the resize matters here
+    steps = runner.meta["preprocessing"]
+    assert steps["input_size"] == [H, W] and steps["network_size"] == list(SIZE)
+    assert steps["normalisation"]["mean"][0] == pytest.approx(123.675)
+
+
+def test_cli_records_the_eval_size_and_checks_against_predict(tmp_path, capsys):
+    """The CLI on a run with ``data.eval_size``: the sidecar says what the artefact does, the
+    check compares with ``predict``, and no onnx_ir warning is printed."""
+    pytest.importorskip("jax2onnx")
+    workdir = tmp_path / "run"
+    shutil.copytree(tiny_workdir(), workdir)
+    config = json.loads((workdir / "config.json").read_text())
+    config["data"]["eval_size"] = list(SIZE)
+    (workdir / "config.json").write_text(json.dumps(config))
+    code = ex.main(["--workdir", str(workdir), "--height", str(H), "--width", str(W),
+                    "--format", "onnx", "--out", str(tmp_path / "out"), "--check"])
+    captured = capsys.readouterr()
+    assert code == 0 and "onnx_ir" not in captured.err and "WARNING" not in captured.err
+    report = json.loads(captured.out.strip().splitlines()[-1])
+    assert report["network_size"] == list(SIZE) and report["onnx_check"]["same_ids"] >= 0.999
+    meta = json.loads(artifact.sidecar_path(report["onnx"]).read_text())
+    assert meta["preprocessing"]["network_size"] == list(SIZE)
+    assert meta["input_shape"] == [1, H, W, 3]
+    images = scenes(2, size=(H, W))[0]
+    runner, predictor = onnx.OnnxRunner(report["onnx"]), Predictor.from_workdir(workdir)
+    assert predictor.resize_to == SIZE
+    for image in images:
+        assert np.mean(runner(image[None])[1][0] == predictor.predict(image)) >= 0.999
 
 
 def test_cli_and_loader_errors_name_the_file(tmp_path, capsys):

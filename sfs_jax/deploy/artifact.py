@@ -36,6 +36,28 @@ def inference_function(model: Any, variables: Any) -> Callable[[jax.Array], tupl
     return fn
 
 
+def preprocessing(frame_size: Sequence[int], network_size: Sequence[int] | None
+                  ) -> dict[str, Any]:
+    """What the artefact does to a frame before and after the network, for its sidecar: the
+    same steps as ``Predictor.predict`` of the run (see :meth:`Predictor.export_function`)."""
+    from sfs_jax.models.layers import IMAGENET_MEAN, IMAGENET_STD
+
+    frame = [int(v) for v in frame_size]
+    network = frame if network_size is None else [int(v) for v in network_size]
+    resized = network != frame
+    return {
+        "input_size": frame,
+        "network_size": network,
+        "resize": ("bilinear (antialiased when shrinking), rounded to uint8" if resized
+                   else "none"),
+        "normalisation": {"mean": [round(v, 4) for v in IMAGENET_MEAN],
+                          "std": [round(v, 4) for v in IMAGENET_STD],
+                          "scale": "uint8 0..255 RGB, (x - mean) / std inside the artefact"},
+        "outputs": ("at the input size: ids by nearest neighbour (half-pixel centres), scores "
+                    "bilinear" if resized else "at the input size"),
+    }
+
+
 def sidecar(input_shape: Sequence[Any], class_table: ClassTable, *, fmt: str,
             info: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """What a deployment needs to know besides the artefact itself."""

@@ -1,15 +1,21 @@
 """Deployment artefacts: a serialised ``jax.export`` module and an ONNX model.
 
 ``python -m sfs_jax.export --workdir DIR --height H --width W [--format onnx|stablehlo|both]
-[--out DIR] [--checkpoint best] [--batch N] [--check] [--bench N]``
+[--out DIR] [--checkpoint best] [--batch N] [--resize h w | --no-resize] [--check] [--bench N]``
 
-Both artefacts compute the same function of one uint8 NHWC RGB batch (eval mode, every variable
-closed over as a constant, BatchNorm reduced to a per-channel affine map)::
+Both artefacts compute the same function of one uint8 NHWC RGB batch of frames of ``H × W``
+(eval mode, every variable closed over as a constant, BatchNorm reduced to a per-channel affine
+map)::
 
     images uint8 [N, H, W, 3]  ->  scores float32 [N, H, W, C] (softmax),  ids int32 [N, H, W]
 
-and each is written with a JSON sidecar ``<file>.json`` (input shape, colour order, class table,
-model config, source checkpoint), so a deployment needs the artefact, the sidecar and a runtime:
+with the run's own preprocessing inside: the frame is resized to the run's ``data.eval_size``
+(else ``data.train_resize``; ``--resize h w`` or ``--no-resize`` to choose) exactly as
+``predict`` does, the network normalises it, and ids and scores come back at ``H × W``. So the
+artefact and ``Predictor.from_workdir(DIR).predict`` answer the same for the same frame. Each is
+written with a JSON sidecar ``<file>.json`` (input shape, colour order, ``preprocessing``, class
+table, model config, source checkpoint), so a deployment needs the artefact, the sidecar and a
+runtime:
 
 * ``model_HxW.jaxexport``: ``jax.export.export(jax.jit(fn))(spec).serialize()``; load with
   :func:`load_stablehlo` (``jax.export.deserialize`` + ``.call``; no model code) or
@@ -22,7 +28,8 @@ model config, source checkpoint), so a deployment needs the artefact, the sideca
   onnxruntime rejects ("Unsupported pooling size"), and its patched ``flax.linen.max_pool`` drops
   explicit padding.
 
-``--check`` compares each artefact with the JAX model on a synthetic scene; ``--bench N`` times it.
+``--check`` compares each artefact with ``Predictor.predict`` on a synthetic scene of the export
+size; ``--bench N`` times it.
 """
 
 from __future__ import annotations
@@ -35,14 +42,15 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
 
 from sfs_jax import files
 from sfs_jax.deploy.artifact import (
     ExportError,
     export_stablehlo,
-    inference_function,
     input_spec,
     load_stablehlo,
+    preprocessing,
     sample_images,
     sidecar,
 )
@@ -55,20 +63,27 @@ FORMATS = ("onnx", "stablehlo", "both")
 
 def export_workdir(workdir: str | Path, height: int, width: int, *, fmt: str = "both",
                    out: str | Path | None = None, checkpoint: str = "best", batch: int = 1,
-                   check: bool = False, bench: int = 0) -> dict[str, Any]:
-    """Export the model of a training workdir; returns paths (+ checks / timings)."""
+                   check: bool = False, bench: int = 0,
+                   resize: Sequence[int] | str | None = "config") -> dict[str, Any]:
+    """Export the model of a training workdir for ``height × width`` frames; returns paths
+    (+ checks / timings). ``resize``: ``'config'`` (the run's eval size, as ``predict``),
+    ``(h, w)`` or ``None`` (the network runs at the frame size)."""
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, got '{fmt}'")
-    predictor = Predictor.from_workdir(workdir, checkpoint, resize_to=None)
-    fn = inference_function(predictor.model, predictor.variables)
+    predictor = Predictor.from_workdir(workdir, checkpoint, resize_to=resize)
+    fn = predictor.export_function()
     out = Path(out) if out else Path(workdir) / "export"
     stem = f"model_{height}x{width}"
+    steps = preprocessing((height, width), predictor.resize_to)
     report: dict[str, Any] = {"workdir": str(workdir), "height": height, "width": width,
-                              "batch": batch or "any"}
-    info = {"model": predictor.info.get("model"),
+                              "batch": batch or "any", "network_size": steps["network_size"]}
+    info = {"model": predictor.info.get("model"), "preprocessing": steps,
             "source": {k: predictor.info.get(k) for k in ("workdir", "checkpoint", "step")}}
     images = sample_images(height, width, batch or 1) if (check or bench) else None
-    reference = jax.device_get(jax.jit(fn)(images)) if images is not None else None
+    reference = None
+    if images is not None:  # what predict answers for these frames
+        ids, scores = predictor.predict(images, return_scores=True)
+        reference = (scores, ids.astype(np.int32))
     if fmt in ("stablehlo", "both"):
         spec = input_spec(height, width, batch or None)
         path = export_stablehlo(fn, spec, out / f"{stem}.jaxexport",
@@ -111,8 +126,14 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--checkpoint", default="best", help="best | last | STEP")
     p.add_argument("--batch", type=int, default=1,
                    help="batch size; 0 = any (StableHLO only; ONNX then uses 1)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--resize", nargs=2, type=int, metavar=("H", "W"), default=None,
+                      help="run the network at H×W inside the artefact (default: the run's "
+                           "data.eval_size, else data.train_resize, as predict does)")
+    size.add_argument("--no-resize", action="store_true",
+                      help="run the network at the frame size (--height × --width)")
     p.add_argument("--check", action="store_true",
-                   help="compare each artefact with the JAX model on a synthetic scene")
+                   help="compare each artefact with predict on a synthetic scene")
     p.add_argument("--bench", type=int, default=0, metavar="N",
                    help="time N calls of the JAX model and of each artefact")
     return p.parse_args(list(argv))
@@ -127,7 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         report = export_workdir(args.workdir, args.height, args.width, fmt=args.format,
                                 out=args.out, checkpoint=args.checkpoint, batch=args.batch,
-                                check=args.check, bench=args.bench)
+                                check=args.check, bench=args.bench,
+                                resize=None if args.no_resize else (args.resize or "config"))
     except (ExportError, FileNotFoundError, ValueError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

@@ -210,9 +210,10 @@ def export_onnx(fn: Callable, spec: jax.ShapeDtypeStruct, path: str | Path,
         kwargs = {"opset": opset} if opset else {}
         # jax2onnx 0.12 prints debug lines from its conv plugin; keep stdout for our report.
         with contextlib.redirect_stdout(io.StringIO()), dcrm_tiled.untiled():
-            proto = j2o.to_onnx(simplified(fn, spec), [spec], model_name=path.stem,
+            model = j2o.to_onnx(simplified(fn, spec), [spec], model_name=path.stem,
                                 input_names=["images"], output_names=["scores", "ids"],
-                                **kwargs)
+                                return_mode="ir", **kwargs)
+        proto = _to_proto(model)
     except Exception as e:
         raise ExportError(f"jax2onnx cannot convert the model for {path}: "
                           f"{type(e).__name__}: {e}") from e
@@ -225,6 +226,30 @@ def export_onnx(fn: Callable, spec: jax.ShapeDtypeStruct, path: str | Path,
     ops = sorted({node.op_type for node in proto.graph.node})
     files.write_json_atomic(sidecar_path(path), {**dict(meta), "onnx_operators": ops})
     return path
+
+
+# ONNX operators whose output is boolean whatever their inputs are.
+_BOOLEAN_OPS = frozenset({"Equal", "Greater", "GreaterOrEqual", "Less", "LessOrEqual", "Not",
+                          "And", "Or", "Xor", "IsNaN", "IsInf"})
+
+
+def _to_proto(model: Any) -> Any:
+    """The jax2onnx IR model as a ``ModelProto``, with the element type of boolean values set.
+
+    jax2onnx 0.12's ``lax.ne`` lowering (``Not(Equal(a, b))``, used by ``jax.image.resize``'s
+    weight normalisation, once per bilinear resize axis) gives the inner ``Equal`` output a shape
+    but no type; onnx_ir then drops that value's optional shape annotation and logs "The value
+    type for shape [1,640] is not known" per value. The graph itself was complete; typing the
+    value as BOOL (what ``Equal`` returns) makes the annotation serialise and the warning go.
+    """
+    import onnx_ir as ir
+
+    for node in ir.traversal.RecursiveGraphIterator(model.graph):
+        if node.op_type in _BOOLEAN_OPS and node.domain in ("", "ai.onnx"):
+            for value in node.outputs:
+                if value.type is None:
+                    value.type = ir.TensorType(ir.DataType.BOOL)
+    return ir.to_proto(model)
 
 
 class OnnxRunner:

@@ -148,8 +148,9 @@ class Predictor:
 
         self = cls.__new__(cls)
         self._setup(forward, (), table, resize_to=size, policy=policy,
-                    info={"export": str(path), **{k: meta[k] for k in ("model", "source")
-                                                   if k in meta}},
+                    info={"export": str(path),
+                          **{k: meta[k] for k in ("model", "source", "preprocessing")
+                             if k in meta}},
                     fixed_size=size)
         self.model = None
         self._export_batch = meta["input_shape"][0]
@@ -240,6 +241,24 @@ class Predictor:
 
     def __call__(self, images: Any, **kwargs: Any) -> Any:
         return self.predict(images, **kwargs)
+
+    # -- export ----------------------------------------------------------------------------------
+    def export_function(self, resize_to: Size | None | str = "default") -> Callable:
+        """``images uint8 [N, H, W, 3] RGB -> (softmax scores [N, H, W, C], int32 ids [N, H, W])``
+        at the input's size through this predictor's own pipeline (resize to ``resize_to``,
+        default :attr:`resize_to`; the network, which normalises; ids and scores resized back)
+        with the variables closed over as constants: the function an export writes, so the
+        artefact answers what :meth:`predict` answers."""
+        if self.model is None:
+            raise ValueError(f"{self.info.get('export')} is already an export")
+        variables = jax.device_get(self._params)
+        size = self.resize_to if resize_to == "default" else _size(resize_to)
+
+        def fn(images: jax.Array) -> tuple[jax.Array, jax.Array]:
+            ids, probs = self._pipeline(variables, images, color="rgb", size=size, scores=True)
+            return probs, ids.astype(jnp.int32)
+
+        return fn
 
     # -- traversability --------------------------------------------------------------------------
     def traversability(self, ids: Any) -> np.ndarray:
