@@ -92,7 +92,7 @@ def test_report_counts_every_input(trained, tmp_path, capsys):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert (report["inputs"], report["succeeded"], report["failed"]) == (3, 1, 2)
     assert {Path(f["input"]).name for f in report["failures"]} == {"missing.png", "broken.png"}
-    over = np.asarray(Image.open(tmp_path / "out" / "overlays" / "0.jpg"))
+    over = np.asarray(Image.open(tmp_path / "out" / "overlays" / "0.png"))  # PNG by default
     assert over.shape[1] == SIZE[1] and over.shape[0] > SIZE[0]  # the legend strip below
     capsys.readouterr()
 
