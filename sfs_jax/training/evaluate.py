@@ -5,7 +5,8 @@ IoU per class, mIoU and the traversability safety figure.
 writes ``eval_<split>.json`` in the workdir (or ``--out``) and prints the per-class IoU table and
 the share of non-traversable pixels predicted traversable. It never touches ``eval.json``, the
 training's own result (with its ``train_seconds`` and checkpoint), which the sweeps read; its
-file records the checkpoint's step and, from ``metrics.jsonl``, the training seconds behind it.
+file records the checkpoint's step and the training seconds behind it (the training's own
+figure for that step, from ``eval.json`` or ``metrics.jsonl``).
 ``data.eval_size`` (h, w), if the run set it, only shrinks the network's input: the predictions
 are resized back to each label's size before they are counted, and the file records both sizes
 (``input_size``, ``scored_sizes``). ``--plots`` redraws the workdir's pictures for that split
