@@ -30,6 +30,11 @@ def test_crlf_pair_list_and_awk_output_of_one(tmp_path):
     # awk '{print "images/" $1 ".png masks/" $1 "_l.png"}' over a CRLF names file keeps the \r
     (root / "awk.txt").write_bytes(b"".join(f"images/{i}\r.png masks/{i}\r_l.png\n".encode()
                                             for i in range(3)))
+    # ... and over ids that carried their extension ('0.png'): 0.png.png and 0.png_l.png
+    (root / "ids.txt").write_bytes(b"".join(
+        f"images/{i}.png\r.png masks/{i}.png\r_l.png\n".encode() for i in range(3)))
+    pairs, problems = pairs_from_list(root, "ids.txt")
+    assert [p.mask.name for p in pairs] == ["0_l.png", "1_l.png", "2_l.png"] and problems == []
     (root / "crlf.txt").write_bytes(b"# pairs\r\n" + b"".join(
         f"images/{i}.png masks/{i}_l.png\r\n".encode() for i in range(3)) + b"bad line x\r\n")
     pairs, problems = pairs_from_list(root, "awk.txt")

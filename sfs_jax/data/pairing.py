@@ -8,6 +8,7 @@ read forgivingly: CRLF or CR line endings, a byte-order mark and stray ``\\r`` i
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -52,17 +53,24 @@ def _resolve(root: Path, text: str) -> Path:
     return root / text.lstrip("/")
 
 
+_INNER_EXT = re.compile("|".join(re.escape(e) for e in IMAGE_EXTS) + r"(?=.)", re.IGNORECASE)
+
+
 def _existing(path: Path) -> Path | None:
-    """``path``, or the one file beside it with the same name up to its image extension(s)
-    (a list naming ``0.png`` where the file is ``0.jpg``, or ``0.png.png``)."""
+    """``path``, or the one file beside it with the same name up to image extensions (a list
+    naming ``0.png`` where the file is ``0.jpg``, ``0.png.png``, or ``0.png_l.png`` for
+    ``0_l.png``: ids that carried their extension into a pattern)."""
     if path.is_file():
         return path
-    stem = strip_image_ext(path.name)
-    if not stem or not path.parent.is_dir():
+    if not path.parent.is_dir():
         return None
-    hits = {p for ext in IMAGE_EXTS for p in (path.parent / (stem + ext),
-                                                 path.parent / (stem + ext.upper()))
-            if p.is_file()}
+    hits = set()
+    for stem in dict.fromkeys((strip_image_ext(path.name),
+                               strip_image_ext(_INNER_EXT.sub("", path.name)))):
+        if stem:
+            hits |= {p for ext in IMAGE_EXTS for p in (path.parent / (stem + ext),
+                                                         path.parent / (stem + ext.upper()))
+                     if p.is_file()}
     return hits.pop() if len(hits) == 1 else None
 
 
