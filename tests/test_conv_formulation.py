@@ -57,24 +57,23 @@ def test_conv2d_values_and_gradients_equal_xla(case, method):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-4)
 
 
-@pytest.mark.parametrize("backward", [("taps", "xla"), ("taps", "col2im"), ("cols", "xla"),
-                                      ("cols", "col2im")])
-def test_every_matmul_backward_equals_xla(backward, monkeypatch):
-    """Each (dW, dx) pair of the matmul VJP, forced on shapes that 'auto' would not give it."""
+@pytest.mark.parametrize("input_grad", ["xla", "col2im"])
+def test_every_matmul_backward_equals_xla(input_grad, monkeypatch):
+    """Each dx of the matmul VJP, forced on shapes that 'auto' would not give it."""
     from sfs_jax.models import conv as conv_lib
 
-    monkeypatch.setattr(conv_lib, "choose_backward", lambda *a: backward)
+    monkeypatch.setattr(conv_lib, "choose_input_grad", lambda *a: input_grad)
     for case in (CASES[1], CASES[2], CASES[4], CASES[-3]):
         test_conv2d_values_and_gradients_equal_xla(case, "matmul_vjp")
 
 
-def test_choose_backward_by_shape():
-    from sfs_jax.models.conv import choose_backward
+def test_choose_input_grad_by_shape():
+    from sfs_jax.models.conv import choose_input_grad
 
-    assert choose_backward((8, 32, 48, 64), (3, 3, 64, 64), (1, 1)) == ("taps", "xla")
-    assert choose_backward((8, 4, 6, 512), (3, 3, 512, 512), (1, 1)) == ("taps", "col2im")
-    assert choose_backward((8, 64, 96, 64), (3, 3, 64, 64), (2, 2)) == ("taps", "col2im")
-    assert choose_backward((8, 128, 192, 3), (7, 7, 3, 64), (2, 2)) == ("cols", "col2im")
+    assert choose_input_grad((8, 32, 48, 64), (3, 3, 64, 64), (1, 1)) == "xla"
+    assert choose_input_grad((8, 4, 6, 512), (3, 3, 512, 512), (1, 1)) == "col2im"
+    assert choose_input_grad((8, 64, 96, 64), (3, 3, 64, 64), (2, 2)) == "col2im"
+    assert choose_input_grad((8, 16, 24, 64), (1, 1, 64, 128), (1, 1)) == "col2im"
 
 
 def test_choose_conv_by_shape():

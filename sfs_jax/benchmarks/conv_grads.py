@@ -6,8 +6,8 @@ Traces one training forward of the network to collect its convolution shapes (wi
 multiplicity), then times ``jax.grad`` of each distinct shape (a random cotangent, both the
 input and the kernel gradient) in rotating rounds under each formulation of
 ``models.conv``: XLA's convolution and its autodiff backward (``xla``), the im2col forward with
-autodiff (``im2col``), and the matmul VJP with each weight gradient (``taps``, ``cols``) and
-input gradient (``xla``, ``col2im``), e.g. ``taps_xla``.
+autodiff (``im2col``), and the matmul VJP (per-tap dW) with either input gradient (``taps_xla``,
+``taps_col2im``).
 The last line is one JSON object: per shape the median ms of each, and the sum over the network
 weighted by multiplicity.
 """
@@ -29,7 +29,7 @@ import numpy as np
 
 from sfs_jax.models import conv as conv_lib
 
-VARIANTS = ("xla", "im2col", "taps_xla", "taps_col2im", "cols_xla", "cols_col2im")
+VARIANTS = ("xla", "im2col", "taps_xla", "taps_col2im")
 
 
 def network_convs(model_name: str, batch: int, height: int, width: int,
@@ -52,14 +52,14 @@ def grad_fn(shape: tuple, variant: str) -> Any:
     """A jitted ``(x, k, ct) -> (dx, dk)`` for one convolution shape under ``variant``."""
     _, _, strides, padding, dilation, groups = shape
     method = {"xla": "xla", "im2col": "im2col"}.get(variant, "auto")
-    choose = tuple(variant.split("_")) if "_" in variant else ("taps", "xla")
+    choose = variant.split("_")[1] if "_" in variant else "xla"
 
     def loss(x, k, ct):
         return jnp.vdot(conv_lib.conv2d(x, k, strides, padding, dilation, groups), ct)
 
     grad = jax.grad(loss, argnums=(0, 1))
     with conv_lib.conv_method(method), \
-            mock.patch.object(conv_lib, "choose_backward", lambda *a: choose):
+            mock.patch.object(conv_lib, "choose_input_grad", lambda *a: choose):
         x_shape, k_shape = shape[0], shape[1]
         args = (jnp.zeros(x_shape), jnp.zeros(k_shape))
         out = jax.eval_shape(lambda x, k: conv_lib.conv2d(x, k, strides, padding, dilation,

@@ -5,8 +5,8 @@ XLA's CPU convolution is close to PyTorch's in the forward pass, but its backwar
 PyTorch on a 2-core CPU, while XLA's float32 matmul runs as fast as PyTorch's. So every ungrouped
 convolution here has a hand-written VJP made of matmuls:
 
-- weight gradient ``dW = colsᵀ · dy`` (``cols``: the ``kh·kw`` strided slices of the padded input,
-  concatenated on the channel axis — im2col, rebuilt in the backward pass instead of kept alive);
+- weight gradient ``dW[tap] = x_tapᵀ · dy``, one matmul per kernel tap (``x_tap``: a strided
+  slice of the padded input, read in place; no im2col matrix is built or transposed);
 - input gradient ``dx = col2im(dy · Wᵀ)``: the same slices scattered back (each one padded into
   place, strides as interior padding, then summed), or for large maps XLA's own transposed
   convolution where that is faster (:func:`choose_input_grad`).
@@ -92,24 +92,19 @@ def choose_conv(x_shape: Sequence[int], kernel_shape: Sequence[int], strides: Se
     return "im2col" if min(ho, wo) <= 2 else "xla"
 
 
-def choose_backward(x_shape: Sequence[int], kernel_shape: Sequence[int],
-                    strides: Sequence[int]) -> tuple[str, str]:
-    """How the matmul VJP computes ``(dW, dx)``: dW by ``'taps'`` (one matmul per kernel tap
-    against the transposed output gradient, no im2col copy) or ``'cols'`` (one matmul over the
-    im2col matrix); dx by ``'xla'`` (XLA's transposed convolution) or ``'col2im'``.
+def choose_input_grad(x_shape: Sequence[int], kernel_shape: Sequence[int],
+                      strides: Sequence[int]) -> str:
+    """How the matmul VJP computes dx: ``'xla'`` (XLA's transposed convolution) or ``'col2im'``.
 
     Measured per shape at BiSeNet's training sizes (``python -m sfs_jax.benchmarks.conv_grads``,
-    docs/BENCHMARKS.md): per-tap dW was the fastest dW on every shape but the 3-channel stem,
-    where 49 thin matmuls lose to one over the im2col matrix; XLA's transposed convolution was
-    the fastest dx at stride 1 on maps from 8 pixels a side up (up to 1.7× faster than XLA's own
-    backward on 3×3 256→256 at 8×16×24), col2im on smaller maps and at stride 2.
+    docs/BENCHMARKS.md): XLA's transposed convolution was the faster dx at stride 1 on maps from
+    8 pixels a side up, col2im on smaller maps and at stride 2. (dW is always per tap: 1.5–2.3×
+    faster than XLA's weight gradient on every BiSeNet shape, the 3-channel stem included.)
     """
-    kh, kw, ci, _ = (int(s) for s in kernel_shape)
+    kh, kw, _, _ = (int(s) for s in kernel_shape)
     ho, wo = int(x_shape[1]) // int(strides[0]), int(x_shape[2]) // int(strides[1])
-    dw = "cols" if ci < 16 else "taps"
     stride1 = tuple(int(s) for s in strides) == (1, 1)
-    dx = "xla" if stride1 and kh * kw > 1 and min(ho, wo) >= 8 else "col2im"
-    return dw, dx
+    return "xla" if stride1 and kh * kw > 1 and min(ho, wo) >= 8 else "col2im"
 
 
 def _pad_input(x: jax.Array, padding: Pads) -> jax.Array:
@@ -179,8 +174,10 @@ def weight_grad_taps(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
             tap = lax.slice(xp, (0, i * dh, j * dw, 0),
                             (b, i * dh + (ho - 1) * sh + 1, j * dw + (wo - 1) * sw + 1, ci),
                             (1, sh, sw, 1))
-            grads.append(dyt @ tap.reshape(b * ho * wo, ci))
-    return jnp.stack(grads).transpose(0, 2, 1).reshape(kh, kw, ci, co)
+            # Transposed per tap, so that XLA emits the product with Co as its minor
+            # dimension (3× faster for the 3-channel stem than a [Co, Ci] product).
+            grads.append((dyt @ tap.reshape(b * ho * wo, ci)).T)
+    return jnp.stack(grads).reshape(kh, kw, ci, co)
 
 
 def _matmul(cols: jax.Array, kernel2d: jax.Array) -> jax.Array:
@@ -209,14 +206,8 @@ def _vjp_fwd(x, kernel, strides, padding, dilation, method):
 def _vjp_bwd(strides, padding, dilation, method, residuals, dy):
     x, kernel = residuals
     kh, kw, ci, co = kernel.shape
-    dw_method, dx_method = choose_backward(x.shape, kernel.shape, strides)
-    if dw_method == "taps":
-        dw = weight_grad_taps(x, dy, (kh, kw), strides, dilation, padding)
-    else:
-        cols = im2col(x, (kh, kw), strides, dilation, padding)
-        dw = lax.dot_general(cols, dy, (((0, 1, 2), (0, 1, 2)), ((), ())))
-    dw = dw.reshape(kernel.shape).astype(kernel.dtype)
-    if dx_method == "xla":
+    dw = weight_grad_taps(x, dy, (kh, kw), strides, dilation, padding).astype(kernel.dtype)
+    if choose_input_grad(x.shape, kernel.shape, strides) == "xla":
         _, pullback = jax.vjp(lambda x: _xla_conv(x, kernel, strides, padding, dilation), x)
         (dx,) = pullback(dy)
     else:
