@@ -75,9 +75,7 @@ def test_val_list_takes_the_listed_images_and_train_the_rest(tmp_path):
     train_names = sorted(train[i]["name"] for i in range(len(train)))
     assert val_names == ["1", "4", "8"]
     assert train_names == sorted(set(map(str, range(10))) - set(val_names))
-    assert verify.preflight(config.data, ["train", "val"]) == {
-        "train": {"items": 7, "seconds": pytest.approx(0, abs=30)},
-        "val": {"items": 3, "seconds": pytest.approx(0, abs=30)}}
+    assert verify.preflight(config.data, ["train", "val"]) == {"train": 7, "val": 3}
 
 
 def test_val_list_in_a_train_folder_keeps_the_test_split_apart(tmp_path):

@@ -52,7 +52,7 @@ def test_preflight_finds_every_bad_file_anywhere_in_the_split(tmp_path):
 
 def test_truncated_jpeg_is_a_problem_and_a_good_split_passes(tmp_path):
     root = _dataset(tmp_path, 6, ext=".jpg")
-    assert verify.preflight(_data(root), ["train"])["train"]["items"] == 6
+    assert verify.preflight(_data(root), ["train"]) == {"train": 6}
     _truncate(root / "images/train/3.jpg")
     with pytest.raises(DatasetError, match=r"(?i)3\.jpg.*truncated"):
         verify.preflight(_data(root), ["train"])
@@ -99,5 +99,6 @@ def test_threads_give_the_results_in_order(tmp_path):
 def test_synthetic_source_is_sampled(tmp_path):
     config = config_lib.base_config()
     config.data.synthetic_size, config.data.synthetic_count = (16, 24), 4
-    done = verify.preflight(config.data, ["train", "val"])
-    assert done["train"]["items"] == 4 and done["val"]["items"] == 1
+    assert verify.preflight(config.data, ["train", "val"]) == {"train": 4, "val": 1}
+    config.data.source = "synthetic_stream"
+    assert verify.preflight(config.data, ["train", "val"]) == {"train": None, "val": 4}

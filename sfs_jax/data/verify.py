@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import os
 import sys
-import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -187,7 +186,7 @@ def _header_problems(pairs: Sequence[Pair]) -> list[str]:
         return [p for p in pool.map(one, pairs) if p]
 
 
-def _sampled_problems(data_config: Any, split: str) -> tuple[int, list[str]]:
+def _sampled_problems(data_config: Any, split: str) -> tuple[int | None, list[str]]:
     """A source without files (synthetic scenes): it exists, is non-empty, a few items read."""
     from sfs_jax.data import build_source, class_table
 
@@ -207,33 +206,31 @@ def _sampled_problems(data_config: Any, split: str) -> tuple[int, list[str]]:
         if bad:
             problems.append(f"mask of {item.get('name', i)} holds label(s) {bad[:8]} outside "
                             f"the {num_classes} classes of data.classes")
-    return n, problems
+    return (None if getattr(source, "unbounded", False) else n), problems
 
 
 def preflight(data_config: Any, splits: Sequence[str], *,
-              limit: int = FULL_CHECK_LIMIT) -> dict[str, dict[str, Any]]:
+              limit: int = FULL_CHECK_LIMIT) -> dict[str, int | None]:
     """Check every split a run reads (every file of folder and CamVid splits, up to ``limit``
     masks per split) and raise one ``DatasetError`` listing the problems of all of them.
 
-    Returns ``{split: {'items': n, 'seconds': s}}``. A configuration that cannot be used (a
-    broken class table or id map) raises ``ValueError`` naming the key.
+    Returns the images per split (``None``: an unbounded stream). A configuration that cannot
+    be used (a broken class table or id map) raises ``ValueError`` naming the key.
     """
     from sfs_jax.data import class_table
 
     class_table(data_config)  # a broken table is one error, not one per split
-    done: dict[str, dict[str, Any]] = {}
+    sizes: dict[str, int | None] = {}
     problems: list[str] = []
     for split in dict.fromkeys(splits):
-        start = time.perf_counter()
         if data_config.source in ("folder", "camvid"):
-            n, found = _folder_problems(data_config, split, limit)
+            sizes[split], found = _folder_problems(data_config, split, limit)
         else:
-            n, found = _sampled_problems(data_config, split)
+            sizes[split], found = _sampled_problems(data_config, split)
         problems += [f"split '{split}': {p}" for p in found]
-        done[split] = {"items": n, "seconds": round(time.perf_counter() - start, 3)}
     if problems:
-        raise DatasetError(_message(problems, list(done)))
-    return done
+        raise DatasetError(_message(problems, list(sizes)))
+    return sizes
 
 
 def _message(problems: Sequence[str], splits: Sequence[str]) -> str:
