@@ -37,7 +37,7 @@ import jax
 import jax.numpy as jnp
 
 from sfs_jax.models import dcrm_factored, dcrm_tiled
-from sfs_jax.models.layers import ConvBNReLU, Dtype, resize
+from sfs_jax.models.layers import Conv, ConvBNReLU, Dtype, resize, same_padding
 
 FILTERS = ("dynamic", "static", "conv")
 UPSAMPLES = ("bilinear", "nearest")
@@ -178,8 +178,8 @@ class DCRM(nn.Module):
         x = z.astype(self.dtype)
         if self.filter == "conv":  # no pooling: a learned k×k convolution on the scores
             k = int(self.conv_kernel)
-            t = nn.Conv(c, (k, k), padding="SAME", kernel_init=nn.initializers.zeros,
-                        dtype=self.dtype, name="conv_filter")(x)
+            t = Conv(c, (k, k), padding=same_padding(x.shape[1:3], (k, k), (1, 1)),
+                     kernel_init=nn.initializers.zeros, dtype=self.dtype, name="conv_filter")(x)
         elif self.filter == "dynamic":
             pooled = dcrm_tiled.pool_grid(x, int(self.pool))
             h = x
