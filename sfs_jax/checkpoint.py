@@ -12,21 +12,25 @@ temporary directory and renames it when complete, and lists only complete step d
 save interrupted by a crash is never picked up on restore (it is cleaned up on the next start).
 Saving is synchronous by default: when ``save`` returns, the checkpoint is on disk.
 
-Verified: once a step is committed, ``checksums.json`` in its folder records the size and SHA-256
-of every file in it; ``restore`` checks them first. ``restore('last')`` / ``restore('best')`` skip
-a corrupt or incomplete checkpoint (reported on stderr by step, with what is wrong) and take the
-next good one; a checkpoint without ``checksums.json`` (written by an older version, or killed
-between the commit and the manifest) is restored unverified. A failed save (a full disk) removes
-its temporary folder and raises one ``CheckpointError`` line; orbax's own error log is held back.
+Verified: ``checksums.json`` (size and SHA-256 of every file but the two orbax writes while it
+commits) is written into the step's temporary folder before orbax renames it, so every listed step
+holds it; ``restore`` checks them first. ``restore('last')`` / ``restore('best')`` skip a corrupt
+or incomplete checkpoint (reported on stderr by step, with what is wrong) and take the next good
+one. At start, a step without checksums (an older version's) is checked against orbax's layout
+and its checksums are recorded; an incomplete step folder older than a complete one (an
+interrupted deletion) is removed. A failed save (a full disk) removes its temporary folder and
+raises one ``CheckpointError`` line; orbax's own error log is held back, its warnings too.
 """
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import hashlib
 import json
 import logging
 import math
+import re
 import shutil
 import sys
 from collections.abc import Iterator, Mapping
@@ -37,22 +41,26 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers as ocm
+from orbax.checkpoint.path import atomicity
 
 from sfs_jax import files
 
 PyTree = Any
 MANIFEST = "checksums.json"
+# Written by orbax while it commits a step, after the manifest: not in it.
+COMMIT_FILES = frozenset({"_CHECKPOINT_METADATA", "commit_success.txt"})
 
 
-class _NoMetricsWarningFilter(logging.Filter):
-    """Drop orbax's per-save warning for checkpoints saved without an evaluation: in this trainer
-    most checkpoints are (only evaluated ones compete for 'best'), so it would only be noise."""
+class _OrbaxWarningFilter(logging.Filter):
+    """Keep orbax's warnings off the console: each one is about something this module handles
+    and reports in its own words (a step saved without an evaluation, a step folder without
+    metadata); its errors pass (a failing save holds them back, see ``_quiet_errors``)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith("Requested `tracked_metric`")
+        return record.levelno >= logging.ERROR or "orbax" not in record.pathname
 
 
-logging.getLogger("absl").addFilter(_NoMetricsWarningFilter())
+logging.getLogger("absl").addFilter(_OrbaxWarningFilter())
 
 
 class _DropErrors(logging.Filter):
@@ -65,6 +73,7 @@ class _DropErrors(logging.Filter):
 
 @contextlib.contextmanager
 def _quiet_errors() -> Iterator[None]:
+    """Hold back orbax's error log while a save runs (a failing one says it once, raised)."""
     loggers = [logging.getLogger(n) for n in ("absl", "orbax", "")]
     dropper = _DropErrors()
     for lg in loggers:
@@ -92,16 +101,55 @@ def _file_digest(path: Path) -> str:
 def _manifest_of(step_dir: Path) -> dict[str, dict[str, Any]]:
     return {p.relative_to(step_dir).as_posix(): {"size": p.stat().st_size,
                                                  "sha256": _file_digest(p)}
-            for p in sorted(step_dir.rglob("*")) if p.is_file() and p.name != MANIFEST}
+            for p in sorted(step_dir.rglob("*"))
+            if p.is_file() and p.name != MANIFEST
+            and p.relative_to(step_dir).as_posix() not in COMMIT_FILES}
+
+
+def write_manifest(step_dir: Path, step: int) -> None:
+    files.write_json_atomic(step_dir / MANIFEST, {"step": step, "files": _manifest_of(step_dir)})
+
+
+class _ManifestBeforeCommit(atomicity.AtomicRenameTemporaryPath):
+    """Orbax's atomic rename, with ``checksums.json`` written into the step's temporary folder
+    first: a step that is listed (renamed) always holds its checksums, whatever kills the
+    process when."""
+
+    async def finalize(self, *args: Any, **kwargs: Any) -> None:
+        final = Path(self.get_final())
+        if final.name.isdigit() and jax.process_index() == 0:
+            await asyncio.to_thread(write_manifest, Path(self.get()), int(final.name))
+        await super().finalize(*args, **kwargs)
+
+
+#: What every committed step folder holds, by orbax's layout (checked where a step has no
+#: manifest: a step of an older version, or one half deleted).
+REQUIRED = ("_CHECKPOINT_METADATA", "state/_METADATA", "state/manifest.ocdbt",
+            "loader/metadata", "info/metadata")
+
+
+def _incomplete(step_dir: Path) -> str | None:
+    """What a step folder lacks of orbax's committed layout (or of its manifest's files)."""
+    listed = list(REQUIRED)
+    manifest = step_dir / MANIFEST
+    if manifest.is_file():
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError):  # verify() says so
+            listed += list(json.loads(manifest.read_text())["files"])
+    missing = [name for name in dict.fromkeys(listed) if not (step_dir / name).is_file()]
+    if not missing:
+        return None
+    more = f" (+{len(missing) - 3} more)" if len(missing) > 3 else ""
+    return ", ".join(missing[:3]) + more + " missing"
 
 
 def verify_step_dir(step_dir: str | Path) -> str | None:
-    """What is wrong with a committed checkpoint folder (``None``: matches its manifest, or it has
-    none): missing files, other sizes, other checksums."""
+    """What is wrong with a committed checkpoint folder (``None``: matches its manifest):
+    missing files, other sizes, other checksums; without a manifest, what it lacks of orbax's
+    committed layout."""
     step_dir = Path(step_dir)
     path = step_dir / MANIFEST
     if not path.is_file():
-        return None
+        return _incomplete(step_dir)
     try:
         expected = json.loads(path.read_text())["files"]
     except (OSError, ValueError, KeyError, TypeError) as e:
@@ -150,6 +198,11 @@ def _reason(e: BaseException) -> str:
     os_error = files.find_os_error(e)
     if os_error is not None:
         return files.error_line(os_error) if os_error.filename else files.os_error_reason(os_error)
+    # TensorStore's wording: '... Failed writing: "FILE": Failed to write N bytes to file 7:
+    # File too large [os_error_code='27']'
+    system = re.search(r'Failed writing: "([^"]+)".*: ([^:\[]+?) \[os_error_code', str(e))
+    if system:
+        return f"{system.group(1)}: {system.group(2).strip()}"
     return files.os_error_reason(e)
 
 
@@ -198,13 +251,17 @@ class Checkpointer:
         ])
         options = ocp.CheckpointManagerOptions(
             preservation_policy=policy, best_fn=key, best_mode=best_mode,
-            enable_async_checkpointing=async_save, cleanup_tmp_directories=True, create=True)
+            enable_async_checkpointing=async_save, cleanup_tmp_directories=True, create=True,
+            temporary_path_class=_ManifestBeforeCommit)
         try:
             self._manager = ocp.CheckpointManager(self.directory, options=options,
                                                   item_names=("state", "loader", "info"))
         except Exception as e:  # unreadable directory, a file in the way, ...
             raise CheckpointError(f"cannot open checkpoint directory {self.directory}: "
                                   f"{_reason(e)}") from None
+        if self.directory.is_dir():
+            self._tidy()
+            self._manager.reload()
 
     # -- queries -------------------------------------------------------------------------------
     def latest_step(self) -> int | None:
@@ -250,18 +307,36 @@ class Checkpointer:
             self._remove_tmp(int(step))
             raise CheckpointError(f"cannot save checkpoint {self.step_path(step)}: "
                                   f"{_reason(e)}") from None
-        if not self._async:
-            self._write_manifest(int(step))
 
     def _write_manifest(self, step: int) -> None:
+        """Checksums of a committed step that has none (an older version wrote it)."""
         step_dir = self.step_path(step)
         if jax.process_index() == 0 and step_dir.is_dir():  # one writer on a shared folder
             try:
-                files.write_json_atomic(step_dir / MANIFEST, {"step": step,
-                                                              "files": _manifest_of(step_dir)})
+                write_manifest(step_dir, step)
             except OSError as e:
-                raise CheckpointError(f"cannot save checkpoint {step_dir}: "
+                raise CheckpointError(f"cannot write {step_dir / MANIFEST}: "
                                       f"{files.error_line(e)}") from None
+
+    def _tidy(self) -> None:
+        """At start: remove step folders that an interrupted deletion left incomplete (older
+        than a complete step), and record the checksums of complete steps that have none."""
+        steps = sorted((int(p.name) for p in self.directory.iterdir()
+                        if p.is_dir() and p.name.isdigit()), reverse=True)
+        complete_seen = False
+        for step in steps:
+            step_dir = self.step_path(step)
+            missing = _incomplete(step_dir)
+            if missing is None:
+                complete_seen = True
+                if not (step_dir / MANIFEST).is_file():
+                    self._write_manifest(step)
+                    warn(f"checkpoint step {step} in {self.directory} had no {MANIFEST}; its "
+                         "orbax metadata shows it complete, checksums recorded now")
+            elif complete_seen and jax.process_index() == 0:
+                shutil.rmtree(step_dir, ignore_errors=True)
+                warn(f"removed {step_dir}: an incomplete checkpoint folder ({missing}) left by "
+                     "an interrupted deletion")
 
     def _remove_tmp(self, step: int) -> None:
         """A failed save's temporary folder (``STEP.orbax-checkpoint-tmp*``), and nothing else."""
@@ -378,9 +453,7 @@ class Checkpointer:
             self._pending.clear()
             raise CheckpointError(f"a checkpoint save in {self.directory} failed: "
                                   f"{_reason(e)}") from None
-        pending, self._pending = self._pending, []
-        for step in pending:
-            self._write_manifest(step)
+        self._pending.clear()
 
     def close(self) -> None:
         self.wait()

@@ -143,3 +143,59 @@ def test_a_full_disk_during_a_save_is_one_line_and_leaves_no_temporary_folder(tm
     assert len(lines) == 1, proc.stderr[-3000:]
     assert "cannot save checkpoint" in lines[0] and "2" in lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["1"]
+
+
+KILL_AFTER_COMMIT = """
+import os, signal, sys
+import jax.numpy as jnp
+from sfs_jax import checkpoint
+real = checkpoint.atomicity.AtomicRenameTemporaryPath.finalize
+async def finalize_then_die(self, *a, **k):
+    await real(self, *a, **k)
+    if self.get_final().name == "2":
+        os.kill(os.getpid(), signal.SIGKILL)  # right after orbax renamed step 2 into place
+checkpoint.atomicity.AtomicRenameTemporaryPath.finalize = finalize_then_die
+ck = checkpoint.Checkpointer(sys.argv[1], keep=3)
+for step in (1, 2):
+    ck.save(step, {"w": jnp.full((64, 64), float(step))})
+"""
+
+
+def test_a_kill_right_after_the_commit_leaves_the_step_with_its_checksums(tmp_path):
+    proc = subprocess.run([sys.executable, "-c", KILL_AFTER_COMMIT, str(tmp_path)],
+                          capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)})
+    assert proc.returncode == -9, proc.stderr[-3000:]
+    ck = checkpoint_lib.Checkpointer(tmp_path, keep=3)
+    assert ck.all_steps() == [1, 2]
+    assert (ck.step_path(2) / checkpoint_lib.MANIFEST).is_file()
+    overwrite_middle(data_file(ck.step_path(2)))
+    assert "checksum differs" in ck.verify(2)
+
+
+def test_start_removes_half_deleted_steps_and_records_missing_checksums(tmp_path, capfd):
+    saved(tmp_path)
+    capfd.readouterr()
+    half = tmp_path / "checkpoints" / "1"  # as a deletion killed part-way leaves it
+    for name in ("_CHECKPOINT_METADATA", "state/_METADATA", checkpoint_lib.MANIFEST):
+        (half / name).unlink()
+    (tmp_path / "checkpoints" / "2" / checkpoint_lib.MANIFEST).unlink()  # an older version's
+    ck = checkpoint_lib.Checkpointer(tmp_path / "checkpoints", keep=3)
+    err = capfd.readouterr().err.strip().splitlines()
+    assert len(err) == 2, err  # one line each, no orbax warnings
+    assert err[0].startswith("warning: checkpoint step 2 in ") and "recorded now" in err[0]
+    assert err[1].startswith(f"warning: removed {half}: an incomplete checkpoint folder")
+    assert not half.exists() and ck.all_steps() == [2, 3]
+    assert ck.verify(2) is None and (ck.step_path(2) / checkpoint_lib.MANIFEST).is_file()
+    overwrite_middle(data_file(ck.step_path(2)))
+    assert "checksum differs" in ck.verify(2)  # verified from now on
+    checkpoint_lib.Checkpointer(tmp_path / "checkpoints", keep=3)
+    assert capfd.readouterr().err == ""  # a second start has nothing to say
+
+
+def test_a_tensorstore_write_failure_is_named_by_its_file_and_the_system_words():
+    error = ValueError('OUT_OF_RANGE: Error writing "w/0.0" in OCDBT database at local file '
+                       '"/c/2.tmp/state/ocdbt.process_0/": Failed writing: "/c/2.tmp/d/ab": '
+                       "Failed to write 214790 bytes to file 7: No space left on device "
+                       "[os_error_code='28']")
+    assert checkpoint_lib._reason(error) == "/c/2.tmp/d/ab: No space left on device"
