@@ -8,8 +8,10 @@
 Layout, class-table schema, mask suffixes (``--config.data.mask_suffix=_l`` for ``N.png`` beside
 ``N_l.png``), list files and id remapping: docs/DATA.md. BiSeNet + DCRM from scratch, 2,000 steps
 of batch 4 on 192×256 crops of images scaled by 0.5–1.0, validation on the ``val`` split (also the
-final ``eval.json``). On 2 CPU cores a step at this size takes about a second; frames much larger
-than 1280×640 are best resized (``data.train_resize`` and ``data.eval_size``, (h, w)).
+final ``eval.json``). On 2 CPU cores a step at this size takes about 7 s (11 s with the cores
+shared), so 2,000 steps take about 4 hours, and the first step also compiles (one to several
+minutes; ``train.max_minutes`` stops a run with a checkpoint, the same command continues it);
+frames much larger than 1280×640 are best resized (``data.train_resize``, ``data.eval_size``).
 """
 
 from sfs_jax.config import base_config
