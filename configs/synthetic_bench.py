@@ -1,4 +1,4 @@
-"""The DCRM study's synthetic benchmark (issue 17): unbounded training scenes at 128×192.
+"""The DCRM study's synthetic benchmark: unbounded training scenes at 128×192.
 
 At 128×192 curbs and braille blocks are several pixels thick (``python -m
 sfs_jax.benchmarks.synthetic_stats``; docs/RESULTS.md has the table), training scenes never repeat

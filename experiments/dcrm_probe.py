@@ -1,4 +1,4 @@
-"""The DCRM probe (issue 17): a trained vanilla BiSeNet frozen, only DCRM variants trained on its
+"""The DCRM probe: a trained vanilla BiSeNet frozen, only DCRM variants trained on its
 scores, five seeds each. The frozen net runs in inference mode (its BatchNorm statistics are
 used, never updated) and gets no update at all (``train.trainable=dcrm``); DCRM starts at the
 identity, so step 0 is exactly the vanilla network.

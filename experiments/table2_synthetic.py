@@ -1,4 +1,4 @@
-"""Table 2 on the synthetic benchmark (issue 17): BiSeNet, five rows × five seeds, paired by seed.
+"""Table 2 on the synthetic benchmark: BiSeNet, five rows × five seeds, paired by seed.
 
 Rows: vanilla; DCRM (dynamic filter + ASN); the paper's static row, PUDF "replaced with a simple
 convolution" (a learned 3×3 convolution on the scores, no pooling, ASN kept); DCRM without ASN;
@@ -10,8 +10,8 @@ training scenes in the same order (tests/test_study.py), so rows are compared se
         --workdir workdirs/sweeps/table2_synthetic
     python -m sfs_jax.studies.stats workdirs/sweeps/table2_synthetic --baseline vanilla
 
-The budget (``train.steps``) is the one chosen on val (docs/RESULTS.md); the base's 3,000 is a
-placeholder until the convergence curves are in.
+The budget (``train.steps``) is chosen on val (docs/RESULTS.md, which runs these rows at 3,200
+steps, not yet converged); the base's 3,000 is only a default.
 """
 
 
