@@ -43,8 +43,10 @@ from jax import lax
 from sfs_jax.models.layers import Dtype, conv2d
 
 #: Bytes of the per-band filter tensor (B × tile × W × C²) aimed at when choosing ``tile``:
-#: small enough to stay in the core's caches together with the band's other intermediates.
-TILE_BYTES = 2 << 20
+#: large enough that the per-band loop's overhead is amortised, small enough for the caches.
+#: At 640×1280, C = 11, eval, 2-core AMD EPYC: 8-row bands took 219 ms, 3-row (2 MB) 271 ms,
+#: 20-row 243 ms, 80-row 298 ms (docs/BENCHMARKS.md).
+TILE_BYTES = 6 << 20
 #: Sizes below which DCRM runs untiled (``tile=None``), in bytes of the C² filter tensor the
 #: materialised form would have (B × H × W × C²). In eval, bands are faster from about this size
 #: (1.2× at 8×128×192) and keep 640×1280 in a few MB. In training the untiled form never forms
@@ -334,7 +336,10 @@ class _Bands:
         nl, tile = self.nl, self.tile
         s0 = self.start[t]
         rows = lax.dynamic_slice_in_dim(self.pooled_cols, self.row_starts[t], self.nb, axis=1)
-        p = jnp.einsum("rk,bksc->brsc", self.row_weights[t], rows)  # B × tile × W × C
+        # B × tile × W × C: each band row mixes its nb (1–2) pooled rows; written as a sum of
+        # broadcast products (XLA lowered the einsum to a dot with a 3-wide minor dimension).
+        weights = self.row_weights[t]
+        p = sum(weights[None, :, k, None, None] * rows[:, k, None] for k in range(self.nb))
         tt = jnp.einsum("ij,brsj->brsi", self.hm, p)
         if self.hk is not None:
             if nl:
