@@ -17,14 +17,14 @@ from typing import Any
 
 import jax
 import ml_collections
-import numpy as np
 
 from sfs_jax import checkpoint as checkpoint_lib
-from sfs_jax import classes, files, models, optim, parallel, schedule
 from sfs_jax import config as config_lib
 from sfs_jax import data as data_lib
+from sfs_jax import files, models, optim, parallel, schedule
 from sfs_jax import seeds as seeds_lib
 from sfs_jax import step as step_lib
+from sfs_jax.data import verify
 from sfs_jax.models import layers
 from sfs_jax.models import weights as weights_lib
 
@@ -163,9 +163,6 @@ def seed_configs(config: ml_collections.ConfigDict) -> list[ml_collections.Confi
 
 # ----------------------------------------------------------------------------- pre-flight
 
-PREFLIGHT_SAMPLES = 4  # masks read per split
-
-
 def run_splits(config: ml_collections.ConfigDict) -> list[str]:
     """The splits a training run reads: train, val (validation) and the final ``eval.split``."""
     return list(dict.fromkeys(["train", "val", str(config.eval.split)]))
@@ -173,32 +170,20 @@ def run_splits(config: ml_collections.ConfigDict) -> list[str]:
 
 def preflight(config: ml_collections.ConfigDict, splits: Sequence[str] | None = None
               ) -> dict[str, int | None]:
-    """Seconds, not hours: before anything compiles, every split the run will read exists and is
-    non-empty, the class table loads, and a few masks of each split (spread over it) hold only
-    known labels. Raises ``data.DatasetError`` / ``ValueError`` / ``FileNotFoundError`` naming
-    the split, file or key. Returns the images per split (``None``: an unbounded stream)."""
-    table = data_lib.class_table(config.data)
-    num_classes = len(table)
-    sizes: dict[str, int | None] = {}
-    for split in run_splits(config) if splits is None else splits:
+    """Before anything compiles: every split the run will read exists and is non-empty, the
+    class table loads, and every pair of a folder/CamVid split is read (image header and end,
+    the whole mask and its label ids: ``data.verify.preflight``, on a thread pool). Raises
+    ``data.DatasetError`` / ``ValueError`` / ``FileNotFoundError`` naming the split, file or key,
+    one error listing every problem. Returns the images per split (``None``: unbounded)."""
+    splits = list(dict.fromkeys(run_splits(config) if splits is None else splits))
+    for split in splits:
         try:
             source = data_lib.build_source(config.data, split)
         except (data_lib.DatasetError, FileNotFoundError, ValueError) as e:
             raise type(e)(f"split '{split}' (needed by this run) cannot be read: {e}") from None
-        n = len(source)
-        sizes[split] = None if getattr(source, "unbounded", False) else n
-        if n == 0:
+        if len(source) == 0:
             raise data_lib.DatasetError(f"split '{split}' (needed by this run) has no images")
-        for i in sorted({round(k * (n - 1) / max(PREFLIGHT_SAMPLES - 1, 1))
-                         for k in range(min(PREFLIGHT_SAMPLES, n))}):
-            item = source[i]  # folder sources check the mask's values against the table here
-            labels = np.unique(np.asarray(item["label"]))
-            bad = [int(v) for v in labels if v >= num_classes and v != classes.IGNORE]
-            if bad:
-                raise data_lib.DatasetError(
-                    f"split '{split}': mask of {item.get('name', i)} holds label(s) {bad[:8]} "
-                    f"outside the {num_classes} classes of data.classes")
-    return sizes
+    return verify.preflight(config.data, splits)
 
 
 # ----------------------------------------------------------------------------- same experiment

@@ -102,3 +102,17 @@ def test_synthetic_source_is_sampled(tmp_path):
     assert verify.preflight(config.data, ["train", "val"]) == {"train": 4, "val": 1}
     config.data.source = "synthetic_stream"
     assert verify.preflight(config.data, ["train", "val"]) == {"train": None, "val": 4}
+
+
+def test_the_run_layers_preflight_reads_every_file_before_training(tmp_path):
+    """run.preflight (what training calls before compiling) finds a bad mask that a sample of
+    a few files per split would miss."""
+    from sfs_jax import run as run_lib
+
+    root = _dataset(tmp_path, 14)
+    config = config_lib.base_config()
+    config.data.source, config.data.root = "folder", str(root)
+    assert run_lib.preflight(config, ["train"]) == {"train": 14}
+    Image.fromarray(np.full((12, 16), 77, np.uint8)).save(root / "masks/train/7.png")
+    with pytest.raises(DatasetError, match=r"7\.png"):
+        run_lib.preflight(config, ["train"])

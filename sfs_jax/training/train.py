@@ -123,10 +123,6 @@ def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence
     workdirs = [Path(w) for w in workdirs]
     for c, w in zip(configs, workdirs, strict=True):
         run_lib.check_same_experiment(w, c)
-    extended = [run_lib.extend_config(w, c) for c, w in zip(configs, workdirs, strict=True)]
-    configs = [c for c, _ in extended]
-    base = configs[0]
-    sizes = run_lib.preflight(base)
     held = [checkpoint_lib.Checkpointer(w / "checkpoints").all_steps()
             if (w / "checkpoints").is_dir() else [] for w in workdirs]
     if any(held) and not all(held):
@@ -134,6 +130,10 @@ def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence
             "the seeds trained together must all be new or all resume: "
             + ", ".join(f"{w / 'checkpoints'}: {h or 'none'}"
                         for w, h in zip(workdirs, held, strict=True)))
+    extended = [run_lib.extend_config(w, c) for c, w in zip(configs, workdirs, strict=True)]
+    configs = [c for c, _ in extended]
+    base = configs[0]
+    sizes = run_lib.preflight(base)
     ckpts = [checkpoint_lib.Checkpointer(w / "checkpoints", keep=base.train.keep)
              for w in workdirs]
     group = _Group(list(configs), workdirs, ckpts, is_main=jax.process_index() == 0,
