@@ -61,7 +61,10 @@ def base_config() -> ml_collections.ConfigDict:
     # train split is unbounded and val/test hold synthetic_count scenes each
     c.data.synthetic_count = 64
     c.data.synthetic_seed = 0  # fixes the synthetic dataset independently of the training seed
-    c.data.eval_size = ()  # () = full resolution; (h, w) resizes evaluation images
+    # () = the network sees each evaluated frame at its own size; (h, w) only shrinks the
+    # network's input (also predict's and export's): predictions are resized back and every
+    # frame is scored at its own resolution
+    c.data.eval_size = ()
     c.data.train_resize = ()  # optional (h, w) every training image is resized to before augmenting
     c.data.scale_range = (0.5, 2.0)
     c.data.crop = (64, 96)
