@@ -60,6 +60,10 @@ def base_config() -> ml_collections.ConfigDict:
     # synthetic train scenes (val/test get a quarter); with data.source='synthetic_stream' the
     # train split is unbounded and val/test hold synthetic_count scenes each
     c.data.synthetic_count = 64
+    # val / test scenes of the synthetic sources; 0 keeps the rule above (a quarter of
+    # synthetic_count, or synthetic_count with 'synthetic_stream')
+    c.data.synthetic_val_count = 0
+    c.data.synthetic_test_count = 0
     c.data.synthetic_seed = 0  # fixes the synthetic dataset independently of the training seed
     # () = the network sees each evaluated frame at its own size; (h, w) only shrinks the
     # network's input (also predict's and export's): predictions are resized back and every

@@ -1,3 +1,4 @@
+import json
 import pickle
 
 import cv2
@@ -130,3 +131,43 @@ def test_source_len_items_pickle():
         src[5]
     with pytest.raises(ValueError, match="data.classes"):
         SyntheticSource(5, table=ClassTable.from_dict(CAMVID_CLASSES.to_dict()["classes"][:3]))
+
+
+def test_val_and_test_counts_of_the_synthetic_sources():
+    from sfs_jax import data
+    from sfs_jax.config import apply_overrides, base_config
+
+    def lengths(**kw):
+        cfg = apply_overrides(base_config(), {f"data.{k}": v for k, v in kw.items()}).data
+        return [len(data.build_source(cfg, s)) for s in ("train", "val", "test")]
+
+    assert lengths(synthetic_count=1251) == [1251, 312, 312]  # the default: a quarter each
+    assert lengths(synthetic_count=1251, synthetic_val_count=355,
+                   synthetic_test_count=256) == [1251, 355, 256]
+    stream = lengths(source="synthetic_stream", synthetic_count=256)
+    assert stream[1:] == [256, 256]
+    assert lengths(source="synthetic_stream", synthetic_count=256,
+                   synthetic_val_count=355)[1:] == [355, 256]
+    # The fixed set's test scenes with synthetic_test_count are the stream's test scenes.
+    both = [apply_overrides(base_config(), {"data.source": src, "data.synthetic_count": n,
+                                            "data.synthetic_size": (24, 32), **extra}).data
+            for src, n, extra in (("synthetic", 1251, {"data.synthetic_test_count": 256}),
+                                  ("synthetic_stream", 256, {}))]
+    a, b = (data.build_source(cfg, "test")[255] for cfg in both)
+    assert a["name"] == b["name"] and np.array_equal(a["label"], b["label"])
+    for key, value in (("synthetic_val_count", -1), ("synthetic_test_count", True)):
+        cfg = apply_overrides(base_config(), {f"data.{key}": value}).data
+        with pytest.raises(ValueError, match=f"data.{key}"):
+            data.build_source(cfg, key.split("_")[1])
+
+
+def test_runs_recorded_before_the_count_keys_are_the_same_experiment():
+    from sfs_jax import config as config_lib
+    from sfs_jax import run
+
+    old = json.loads(config_lib.to_json(config_lib.base_config()))
+    for key in ("synthetic_val_count", "synthetic_test_count"):
+        del old["data"][key]  # a config.json written before the keys existed
+    assert run.experiment_diff(old, config_lib.from_dict(old)) == []
+    moved = config_lib.apply_overrides(config_lib.from_dict(old), {"data.synthetic_val_count": 355})
+    assert run.experiment_diff(old, moved) == ["data.synthetic_val_count: 0 → 355"]

@@ -85,22 +85,34 @@ def _synthetic(data_config: Any, split: str, table: ClassTable) -> SyntheticSour
         raise ValueError(f"synthetic scenes have splits train/val/test, not '{split}'")
     count = int(data_config.synthetic_count)
     if split != "train":
-        count = max(1, count // 4)
+        count = held_out_count(data_config, split, max(1, count // 4))
     return SyntheticSource(count, tuple(data_config.synthetic_size),
                            seed=int(data_config.synthetic_seed), split=split, table=table)
 
 
+def held_out_count(data_config: Any, split: str, default: int) -> int:
+    """Scenes of the synthetic ``val`` or ``test`` split: ``data.synthetic_<split>_count``, or
+    ``default`` (the source's own rule) where that is 0."""
+    key = f"synthetic_{split}_count"
+    value = data_config.get(key, 0)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise ValueError(f"config key 'data.{key}' must be a whole number of scenes >= 0 "
+                         f"(0 = the default of {default}), got {value!r}")
+    return int(value) or int(default)
+
+
 @register_source("synthetic_stream")
 def _synthetic_stream(data_config: Any, split: str, table: ClassTable):
-    """Unbounded training scenes; val/test are fixed sets of ``data.synthetic_count`` each."""
+    """Unbounded training scenes; val/test are fixed sets of ``data.synthetic_count`` each
+    (``data.synthetic_val_count`` / ``synthetic_test_count`` where set)."""
     reject_root(data_config)
     if split not in ("train", "val", "test"):
         raise ValueError(f"synthetic scenes have splits train/val/test, not '{split}'")
     size, seed = tuple(data_config.synthetic_size), int(data_config.synthetic_seed)
     if split == "train":
         return SyntheticStream(size, seed=seed, table=table)
-    return SyntheticSource(int(data_config.synthetic_count), size, seed=seed, split=split,
-                           table=table)
+    count = held_out_count(data_config, split, int(data_config.synthetic_count))
+    return SyntheticSource(count, size, seed=seed, split=split, table=table)
 
 
 @register_source("camvid")
