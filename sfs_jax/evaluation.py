@@ -84,6 +84,44 @@ def _network_batch(items: list[dict[str, Any]], size: tuple[int, int]) -> dict[s
             "frames": [it["image"] for it in items]}
 
 
+def split_batches(data_config: Any, split: str, num_images: int = 0
+                  ) -> tuple[int, Iterator[dict[str, Any]]]:
+    """The split's frame count (``num_images`` > 0 caps it) and this process's network batches:
+    at each frame's own size, or at ``data.eval_size`` with each frame's own label in
+    ``labels`` (and image in ``frames``). Together the processes cover exactly those frames."""
+    size = input_size(data_config)
+    source = data_lib.build_source(data_config, split)
+    count = len(source) if num_images <= 0 else min(num_images, len(source))
+    if size is None:
+        batches = data_lib.eval_batches(data_config, split, process_index=jax.process_index(),
+                                        process_count=jax.process_count(),
+                                        num_images=num_images, source=source)
+    else:
+        batches = _full_size_batches(data_config, split, size, source, num_images)
+    return count, batches
+
+
+def frame_predictions(engine: Any, state: Any, config: Any, split: str, *,
+                      num_images: int = 0, progress: bool = False
+                      ) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
+    """``(name, label, prediction)`` of every frame of ``split`` this process evaluates, the
+    prediction (class ids) at the label's own size, exactly as :func:`evaluate_group` counts
+    it (``data.eval_size`` shrinks only the network's input)."""
+    count, batches = split_batches(config.data, split, num_images)
+    bar = tqdm(total=-(-count // jax.process_count()), desc=f"predict {split}", unit="img",
+               disable=not progress, leave=False, dynamic_ncols=True)
+    for batch in batches:
+        _, pred = engine.eval_step(state, engine.put_batch(batch))
+        labels = batch.get("labels", list(batch["label"]))
+        preds = _local_predictions(pred, len(labels), vmapped=False)[0]
+        for name, label, p in zip(batch["name"], labels, preds, strict=True):
+            if name is not None:  # not a padding frame
+                label = np.asarray(label)
+                yield name, label, resize_nearest(np.asarray(p), label.shape)
+        bar.update(len(batch["name"]))
+    bar.close()
+
+
 def _all_processes_sum(cm: np.ndarray) -> np.ndarray:
     if jax.process_count() == 1:
         return cm
@@ -140,15 +178,7 @@ def evaluate_group(engine: Any, state: Any, config: Any, split: str, class_names
     examples: list[list[tuple]] = [[] for _ in range(num_seeds)]
     scored: set[tuple[int, int]] = set()
     start = time.perf_counter()
-    source = data_lib.build_source(config.data, split)
-    # Every process evaluates its share; together they cover exactly these images.
-    count = len(source) if num_images <= 0 else min(num_images, len(source))
-    if size is None:
-        batches = data_lib.eval_batches(config.data, split, process_index=jax.process_index(),
-                                        process_count=jax.process_count(),
-                                        num_images=num_images, source=source)
-    else:
-        batches = _full_size_batches(config.data, split, size, source, num_images)
+    count, batches = split_batches(config.data, split, num_images)
     wanted = set(spread(count, num_vis))
     position = jax.process_index()  # global index of the next image this process evaluates
     bar = tqdm(total=-(-count // jax.process_count()), desc=f"eval {split}", unit="img",
