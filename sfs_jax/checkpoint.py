@@ -19,7 +19,8 @@ or incomplete checkpoint (reported on stderr by step, with what is wrong) and ta
 one. At start, a step without checksums (an older version's) is checked against orbax's layout
 and its checksums are recorded; an incomplete step folder older than a complete one (an
 interrupted deletion) is removed. A failed save (a full disk) removes its temporary folder and
-raises one ``CheckpointError`` line; orbax's own error log is held back, its warnings too.
+raises one ``CheckpointError`` line; orbax's own error log is held back, its warnings too, and
+so are the 'Event loop is closed' reports of the save's writes that finish after it failed.
 """
 
 from __future__ import annotations
@@ -61,6 +62,44 @@ class _OrbaxWarningFilter(logging.Filter):
 
 
 logging.getLogger("absl").addFilter(_OrbaxWarningFilter())
+
+
+def _closed_loop(exc: BaseException | None) -> bool:
+    return isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
+
+
+def _drop_closed_loop_reports(previous: Any) -> Any:
+    """``sys.unraisablehook`` that drops what a failed save's TensorStore writes report when
+    they finish after orbax closed the save's event loop (a traceback ending in 'Event loop is
+    closed' each, up to hundreds); everything else goes to ``previous``."""
+
+    def hook(unraisable: Any) -> None:
+        if not _closed_loop(unraisable.exc_value):
+            previous(unraisable)
+
+    hook.sfs_previous = previous
+    return hook
+
+
+if not hasattr(sys.unraisablehook, "sfs_previous"):
+    sys.unraisablehook = _drop_closed_loop_reports(sys.unraisablehook)
+
+
+class _OrbaxFutureFilter(logging.Filter):
+    """Drop asyncio's 'exception was never retrieved' reports of orbax's own writes: a failed
+    save leaves such futures behind (each with the full disk's traceback, logged when they are
+    garbage-collected); the ``CheckpointError`` of the save says it once."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        tb = record.exc_info[2] if record.exc_info else None
+        while tb is not None:
+            if "orbax" in tb.tb_frame.f_code.co_filename:
+                return False
+            tb = tb.tb_next
+        return True
+
+
+logging.getLogger("asyncio").addFilter(_OrbaxFutureFilter())
 
 
 class _DropErrors(logging.Filter):
@@ -304,6 +343,8 @@ class Checkpointer:
                 else:
                     self._manager.wait_until_finished()
         except Exception as e:
+            with _quiet_errors(), contextlib.suppress(Exception):
+                self._manager.wait_until_finished()  # the save's other writes end first
             self._remove_tmp(int(step))
             raise CheckpointError(f"cannot save checkpoint {self.step_path(step)}: "
                                   f"{_reason(e)}") from None

@@ -145,6 +145,41 @@ def test_a_full_disk_during_a_save_is_one_line_and_leaves_no_temporary_folder(tm
     assert sorted(p.name for p in tmp_path.iterdir()) == ["1"]
 
 
+LATE_REPORTS = """
+import logging, sys
+from sfs_jax import checkpoint
+class Raises:  # reported through sys.unraisablehook when collected
+    def __init__(self, text):
+        self.text = text
+    def __del__(self):
+        raise RuntimeError(self.text)
+Raises("Event loop is closed")  # as a write that finishes after a failed save reports it
+Raises("something else")
+def failed(filename):
+    try:
+        exec(compile("raise OSError(28, 'No space left on device')", filename, "exec"))
+    except OSError:
+        return sys.exc_info()
+logging.basicConfig()
+log = logging.getLogger("asyncio")
+log.error("Future exception was never retrieved", exc_info=failed("/x/orbax/checkpoint/w.py"))
+log.error("Future exception was never retrieved", exc_info=failed("/x/elsewhere.py"))
+"""
+
+
+def test_a_failed_saves_late_reports_stay_off_the_console_and_others_do_not(tmp_path):
+    """A full disk: orbax's TensorStore writes that end after the save failed report 'Event
+    loop is closed', and its unretrieved futures are logged by asyncio when collected (hundreds
+    of lines around the one error); only those are dropped."""
+    proc = subprocess.run([sys.executable, "-c", LATE_REPORTS], capture_output=True, text=True,
+                          timeout=120,
+                          env={**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(REPO)})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Event loop is closed" not in proc.stderr and "something else" in proc.stderr
+    assert proc.stderr.count("never retrieved") == 1 and "elsewhere.py" in proc.stderr
+    assert "orbax" not in proc.stderr
+
+
 KILL_AFTER_COMMIT = """
 import os, signal, sys
 import jax.numpy as jnp
