@@ -1,0 +1,156 @@
+"""BatchNorm folded into the convolution (models/fold.py): equal eval outputs for every network,
+the pairs it finds, and the cases it must leave alone."""
+
+from __future__ import annotations
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from sfs_jax import models
+from sfs_jax.models import fold
+from sfs_jax.models.layers import batch_norm, conv
+
+C = 5
+
+
+def random_variables(shapes, seed: int = 0):
+    """He-scaled kernels and random BatchNorm statistics (so no BatchNorm is an identity)."""
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        name, shape = path[-1].key, leaf.shape
+        if name == "kernel":
+            value = rng.standard_normal(shape) * np.sqrt(2.0 / max(1, np.prod(shape[:-1])))
+        elif name == "scale":
+            value = 1.0 + 0.3 * rng.standard_normal(shape)
+        elif name == "var":
+            value = rng.uniform(0.3, 2.0, shape)
+        else:  # bias, mean, static_filter
+            value = 0.3 * rng.standard_normal(shape)
+        return jnp.asarray(value, jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
+def setup(model, h: int = 32, w: int = 48, batch: int = 2):
+    x = jnp.asarray(np.random.default_rng(1).integers(0, 256, (batch, h, w, 3), np.uint8))
+    shapes = jax.eval_shape(functools.partial(model.init, train=False), jax.random.key(0), x)
+    return random_variables(shapes), x
+
+
+def assert_same_logits(model, variables, x):
+    plain = jax.jit(lambda v, x: model.apply(v, x, train=False))(variables, x)
+    folded = jax.jit(fold.eval_apply(model, True))(variables, x)
+    scale = max(1.0, float(jnp.max(jnp.abs(plain))))
+    np.testing.assert_allclose(np.asarray(folded), np.asarray(plain), rtol=1e-4,
+                               atol=1e-4 * scale)
+
+
+@pytest.mark.parametrize("name", models.model_names())
+def test_folded_eval_equals_plain_eval_for_every_network(name):
+    model = models.create(name, C, width=16)
+    variables, x = setup(model)
+    pairs = fold.find_pairs(model, variables, x, train=False)
+    assert pairs, f"{name}: no BatchNorm folded"
+    assert_same_logits(model, variables, x)
+
+
+def test_bisenet_pairs_are_every_conv_then_batch_norm():
+    # ResNet-18: stem 1 + 8 blocks × 2 + 3 downsample shortcuts = 20. BiSeNet: spatial path 4,
+    # global context 1, two ARMs × (ConvBNReLU + attention conv/BN) 4, refine 2, FFM 1 (its v1
+    # attention has no BatchNorm), main and two aux heads 3 = 15.
+    model = models.create("bisenet", C, width=16)
+    variables, x = setup(model)
+    pairs = fold.find_pairs(model, variables, x, train=False)
+    assert len(pairs) == 35
+    assert len({p.conv for p in pairs}) == len({p.bn for p in pairs}) == 35
+    assert (("net", "backbone", "layer2_0", "downsample_conv"),
+            ("net", "backbone", "layer2_0", "downsample_bn")) in {(p.conv, p.bn) for p in pairs}
+    bn = models.create("bisenet", C, width=16, ffm="bn")
+    assert len(fold.find_pairs(bn, *setup(bn), train=False)) == 36
+
+
+def test_with_dcrm_the_generator_folds_too():
+    model = models.create("bisenet", C, width=16, dcrm={"enabled": True})
+    variables, x = setup(model)
+    pairs = fold.find_pairs(model, variables, x, train=False)
+    assert len(pairs) == 36  # + DCRM's generator ConvBNReLU (untiled at this size)
+    assert any(p.conv[0] == "dcrm" for p in pairs)
+    assert_same_logits(model, variables, x)
+
+
+def test_inception_keeps_its_epsilon():
+    model = models.create("inception_fcn", C)
+    variables, x = setup(model, 40, 40, batch=1)
+    pairs = fold.find_pairs(model, variables, x, train=False)
+    assert {p.epsilon for p in pairs} == {1e-3}
+
+
+def test_training_mode_folds_nothing():
+    model = models.create("bisenet", C, width=16)
+    variables, x = setup(model)
+    assert fold.find_pairs(model, variables, x, train=True, mutable=["batch_stats"]) == ()
+
+
+class _Reuse(nn.Module):
+    """A conv output used by its BatchNorm and by a skip; a conv called twice."""
+
+    @nn.compact
+    def __call__(self, x, train=False):
+        x = x.astype(jnp.float32)
+        y = conv(4, 3, name="reused")(x)
+        a = batch_norm(train, name="bn_reused")(y) + y
+        shared = conv(4, 1, name="shared")
+        b = batch_norm(train, name="bn_shared")(shared(a)) + shared(x)
+        c = batch_norm(train, name="bn_ok")(conv(4, 1, use_bias=True, name="ok")(b))
+        return c
+
+
+def test_a_reused_conv_output_or_a_shared_conv_is_left_alone():
+    model = _Reuse()
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(1, 8, 8, 4)), jnp.float32)
+    variables = random_variables(jax.eval_shape(model.init, jax.random.key(0), x))
+    pairs = fold.find_pairs(model, variables, x)
+    assert [(p.conv, p.bn, p.conv_bias) for p in pairs] == [(("ok",), ("bn_ok",), True)]
+    plain = model.apply(variables, x)
+    folded = fold.apply(model, variables, x)
+    np.testing.assert_allclose(np.asarray(folded), np.asarray(plain), rtol=1e-5, atol=1e-5)
+
+
+def test_fold_variables_removes_the_folded_batch_norms():
+    model = models.create("swiftnet", C, width=16)
+    variables, x = setup(model)
+    pairs = fold.find_pairs(model, variables, x, train=False)
+    folded = fold.fold_variables(variables, pairs)
+    assert "backbone" not in folded["batch_stats"]["net"]  # every ResNet BatchNorm folded
+    assert "backbone" not in folded["params"]["net"] or "bn1" not in \
+        folded["params"]["net"]["backbone"]
+    assert "bn" in folded["batch_stats"]["net"]["spp"]["bottleneck"]  # BN → ReLU → conv: kept
+    assert folded[fold.FOLDED]["net"]["backbone"]["conv1"]["bias"].shape == (64,)
+    plain = jax.jit(lambda v, x: model.apply(v, x, train=False))(variables, x)
+    out = jax.jit(lambda v, x: fold.apply_folded(model, v, pairs, x, train=False))(folded, x)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(plain), rtol=1e-4, atol=1e-4)
+
+
+def test_export_function_holds_folded_weights_and_the_predictor_agrees():
+    from sfs_jax.classes import ClassInfo, ClassTable
+    from sfs_jax.deploy import artifact
+    from sfs_jax.deploy.predictor import Predictor
+
+    model = models.create("bisenet", C, width=16)
+    variables, x = setup(model, batch=1)
+    plain = artifact.inference_function(model, variables)
+    folded = artifact.inference_function(model, variables, fold_batch_norm=True)
+    program = str(jax.make_jaxpr(folded)(x))
+    assert "rsqrt" not in program  # every BatchNorm of BiSeNet folded, at trace time
+    (p_scores, _), (f_scores, f_ids) = jax.jit(plain)(x), jax.jit(folded)(x)
+    np.testing.assert_allclose(np.asarray(f_scores), np.asarray(p_scores), atol=1e-4)
+    table = ClassTable("t", tuple(ClassInfo(i, f"c{i}", (i, i, i), i % 2 == 0) for i in range(C)))
+    predictor = Predictor(model, variables, table, fold_batch_norm=True)
+    ids = predictor.predict(np.asarray(x[0]))
+    assert (ids == np.asarray(f_ids[0])).mean() > 0.999
