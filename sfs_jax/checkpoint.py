@@ -19,8 +19,7 @@ or incomplete checkpoint (reported on stderr by step, with what is wrong) and ta
 one. At start, a step without checksums (an older version's) is checked against orbax's layout
 and its checksums are recorded; an incomplete step folder older than a complete one (an
 interrupted deletion) is removed. A failed save (a full disk) removes its temporary folder and
-raises one ``CheckpointError`` line; orbax's own error log is held back, its warnings too, and
-so are the 'Event loop is closed' reports of the save's writes that finish after it failed.
+raises one ``CheckpointError`` line; orbax's errors, late reports and warnings are held back.
 """
 
 from __future__ import annotations
@@ -34,6 +33,8 @@ import math
 import re
 import shutil
 import sys
+import threading
+import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -64,69 +65,60 @@ class _OrbaxWarningFilter(logging.Filter):
 logging.getLogger("absl").addFilter(_OrbaxWarningFilter())
 
 
-def _closed_loop(exc: BaseException | None) -> bool:
-    return isinstance(exc, RuntimeError) and str(exc) == "Event loop is closed"
-
-
-def _drop_closed_loop_reports(previous: Any) -> Any:
-    """``sys.unraisablehook`` that drops what a failed save's TensorStore writes report when
-    they finish after orbax closed the save's event loop (a traceback ending in 'Event loop is
-    closed' each, up to hundreds); everything else goes to ``previous``."""
-
-    def hook(unraisable: Any) -> None:
-        if not _closed_loop(unraisable.exc_value):
-            previous(unraisable)
-
+def _unraisable_hook(previous: Any) -> Any:
+    """Drop the 'Event loop is closed' reports of a failed save's TensorStore writes that end
+    after orbax closed the save's event loop (up to hundreds); the rest goes to ``previous``."""
+    def hook(u: Any) -> None:
+        if not (isinstance(u.exc_value, RuntimeError) and "loop is closed" in str(u.exc_value)):
+            previous(u)
     hook.sfs_previous = previous
     return hook
 
 
 if not hasattr(sys.unraisablehook, "sfs_previous"):
-    sys.unraisablehook = _drop_closed_loop_reports(sys.unraisablehook)
+    sys.unraisablehook = _unraisable_hook(sys.unraisablehook)
 
 
 class _OrbaxFutureFilter(logging.Filter):
-    """Drop asyncio's 'exception was never retrieved' reports of orbax's own writes: a failed
-    save leaves such futures behind (each with the full disk's traceback, logged when they are
-    garbage-collected); the ``CheckpointError`` of the save says it once."""
+    """Drop asyncio's 'never retrieved' logs of orbax's futures left by a failed save."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        tb = record.exc_info[2] if record.exc_info else None
-        while tb is not None:
-            if "orbax" in tb.tb_frame.f_code.co_filename:
-                return False
+        exc = record.exc_info[1] if record.exc_info else None
+        tb = exc.__traceback__ if exc is not None else None
+        while tb is not None and "orbax" not in tb.tb_frame.f_code.co_filename:
             tb = tb.tb_next
-        return True
+        return tb is None and "orbax-checkpoint-tmp" not in str(exc)
 
 
 logging.getLogger("asyncio").addFilter(_OrbaxFutureFilter())
 
 
-class _DropErrors(logging.Filter):
-    """Held back while a save runs: a failing write makes orbax and its worker threads log the
-    same error hundreds of times; the one ``CheckpointError`` raised afterwards says it once."""
-
-    def filter(self, record: logging.LogRecord) -> bool:
-        return record.levelno < logging.ERROR
-
-
 @contextlib.contextmanager
 def _quiet_errors() -> Iterator[None]:
-    """Hold back orbax's error log while a save runs (a failing one says it once, raised)."""
+    """Hold back orbax's error log while a save runs: a failing write makes orbax and its worker
+    threads log the same error hundreds of times; the ``CheckpointError`` raised says it once."""
     loggers = [logging.getLogger(n) for n in ("absl", "orbax", "")]
-    dropper = _DropErrors()
-    for lg in loggers:
-        lg.addFilter(dropper)
-    handlers = [h for lg in loggers for h in lg.handlers]
-    for h in handlers:
-        h.addFilter(dropper)
+    targets = [*loggers, *(h for lg in loggers for h in lg.handlers)]
+
+    def dropper(record: logging.LogRecord) -> bool:
+        return record.levelno < logging.ERROR
+
+    for t in targets:
+        t.addFilter(dropper)
     try:
         yield
     finally:
-        for lg in loggers:
-            lg.removeFilter(dropper)
-        for h in handlers:
-            h.removeFilter(dropper)
+        for t in targets:
+            t.removeFilter(dropper)
+
+
+def _join_writers(before: set[threading.Thread], timeout: float = 30.0) -> None:
+    """Wait for the writer threads a failed save started (not idle pool workers) to end."""
+    deadline = time.monotonic() + timeout
+    for t in set(threading.enumerate()) - before - {threading.current_thread()}:
+        if not t.name.startswith("ThreadPoolExecutor"):
+            with contextlib.suppress(Exception):  # orbax's threads re-raise their error here
+                t.join(max(0.0, deadline - time.monotonic()))
 
 
 def _file_digest(path: Path) -> str:
@@ -335,6 +327,7 @@ class Checkpointer:
         )
         if self._pending:
             self.wait()  # orbax waits for the previous save anyway; record its manifest first
+        threads = set(threading.enumerate())
         try:
             with _quiet_errors():
                 self._manager.save(int(step), args=args, metrics=tracked, force=True)
@@ -343,8 +336,8 @@ class Checkpointer:
                 else:
                     self._manager.wait_until_finished()
         except Exception as e:
-            with _quiet_errors(), contextlib.suppress(Exception):
-                self._manager.wait_until_finished()  # the save's other writes end first
+            with _quiet_errors():  # the save's other writes end first, unheard
+                _join_writers(threads)
             self._remove_tmp(int(step))
             raise CheckpointError(f"cannot save checkpoint {self.step_path(step)}: "
                                   f"{_reason(e)}") from None

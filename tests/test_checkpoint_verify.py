@@ -3,10 +3,14 @@ fallback to the newest good step (train resume, evaluate --checkpoint last/best)
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
 import os
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import jax
@@ -179,6 +183,34 @@ def test_a_failed_saves_late_reports_stay_off_the_console_and_others_do_not(tmp_
     assert proc.stderr.count("never retrieved") == 1 and "elsewhere.py" in proc.stderr
     assert "orbax" not in proc.stderr
 
+
+
+def test_a_failed_save_waits_for_its_writers_before_it_tidies(tmp_path, monkeypatch, caplog):
+    """Orbax's array writers go on after a save's first error: the save waits for them, so none
+    logs or recreates the temporary folder after the one error line."""
+    ck = checkpoint_lib.Checkpointer(tmp_path)
+    tmp = tmp_path / "3.orbax-checkpoint-tmp"
+
+    def late_writer():
+        time.sleep(0.5)
+        tmp.mkdir(exist_ok=True)
+        (tmp / "late").write_text("x")
+        logging.getLogger("absl").error("a writer failed too")
+
+    class Writer(threading.Thread):  # as orbax's: join re-raises the thread's error
+        def join(self, timeout=None):
+            super().join(timeout)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    def failing_save(*args, **kwargs):
+        Writer(target=late_writer, name="array_type_handler").start()
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(ck._manager, "save", failing_save)
+    with pytest.raises(checkpoint_lib.CheckpointError, match="No space left on device"):
+        ck.save(3, {"w": jnp.zeros(2)})
+    assert not any(t.name == "array_type_handler" for t in threading.enumerate())
+    assert not tmp.exists() and "a writer failed too" not in caplog.text
 
 KILL_AFTER_COMMIT = """
 import os, signal, sys
