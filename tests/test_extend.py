@@ -134,3 +134,12 @@ def test_an_extension_is_recorded_and_resumes_like_an_uninterrupted_one(finished
     else:
         assert rates[5] == 0.0 and rates[6] == pytest.approx(0.01)
     assert checkpoint_lib.Checkpointer(killed / "checkpoints").all_steps()[-1] == 8
+
+
+def test_a_schedule_that_cannot_run_is_refused_before_anything_is_written(tmp_path):
+    """A warm-up past the end is refused before the workdir gets a config.json, so the
+    corrected command is a new run, not 'a different config' against the refused one."""
+    workdir = tmp_path / "run"
+    with pytest.raises(ValueError, match="train.warmup"):
+        train.run(tiny_config(**{"train.warmup": 10}), workdir)
+    assert not (workdir / "config.json").exists() and not (workdir / "checkpoints").exists()

@@ -133,6 +133,7 @@ def _open_group(configs: Sequence[ml_collections.ConfigDict], workdirs: Sequence
     extended = [run_lib.extend_config(w, c) for c, w in zip(configs, workdirs, strict=True)]
     configs = [c for c, _ in extended]
     base = configs[0]
+    schedule.lr_fn(base.train)  # a schedule that cannot run (warm-up past the end) stops here
     sizes = run_lib.preflight(base)
     ckpts = [checkpoint_lib.Checkpointer(w / "checkpoints", keep=base.train.keep)
              for w in workdirs]
