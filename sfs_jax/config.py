@@ -116,6 +116,12 @@ def base_config() -> ml_collections.ConfigDict:
     c.eval.num_images = 0  # 0 = the whole split
     c.eval.num_vis = 4  # validation images in the prediction grid
     c.eval.split = "val"  # split evaluated at the end of training (eval.json)
+    # fold each eval-mode BatchNorm into the convolution before it (evaluation, predict, export;
+    # never training): the same logits within float32 rounding (sfs_jax/models/fold.py). Off by
+    # default: where the weights are arguments of the compiled step (evaluation, Predictor) they
+    # are rescaled on every call, which costs more than it saves on small frames on a CPU
+    # (python -m sfs_jax.benchmarks.fold_bn); an export folds its constant weights once.
+    c.eval.fold_batch_norm = False
     return c
 
 

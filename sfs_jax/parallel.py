@@ -50,6 +50,7 @@ from jax.sharding import PartitionSpec as P
 
 from sfs_jax import step as step_lib
 from sfs_jax.metrics import confusion_matrix
+from sfs_jax.models import fold
 
 AXIS = "data"
 MODES = ("jit", "shard_map", "pmap")
@@ -381,10 +382,13 @@ def _compile(mode: str, mesh: Mesh, step_kw: dict[str, Any], local_train: Callab
 
 
 def create_engine(parallel_config: Any, *, model: Any, tx: Any, train_config: Any,
-                  num_classes: int, mesh: Mesh | None = None) -> Engine:
+                  num_classes: int, mesh: Mesh | None = None,
+                  fold_batch_norm: bool = False) -> Engine:
     """Compile ``step.train_step`` and an evaluation step for ``parallel.mode`` on ``mesh``
     (default: every device of every process); ``model`` must be built with
-    ``axis_name=batch_norm_axis(parallel_config)``. Compilation happens at the first call."""
+    ``axis_name=batch_norm_axis(parallel_config)``. Compilation happens at the first call.
+    ``fold_batch_norm`` (``eval.fold_batch_norm``) folds BatchNorms into their convolutions in
+    the evaluation step only (:mod:`sfs_jax.models.fold`)."""
     mode, accum = parallel_settings(parallel_config)
     _check_model_axis(model, mode)
     mesh = make_mesh() if mesh is None else mesh
@@ -396,8 +400,10 @@ def create_engine(parallel_config: Any, *, model: Any, tx: Any, train_config: An
         rng = jax.random.fold_in(rng, jax.lax.axis_index(AXIS))
         return step_lib.train_step(state, batch, rng, axis_name=AXIS, **step_kw)
 
+    forward = fold.eval_apply(model, fold_batch_norm)
+
     def local_eval(state, batch, axis_name):
-        logits = model.apply(state.variables, batch["image"], train=False)
+        logits = forward(state.variables, batch["image"])
         cm = confusion_matrix(jnp.argmax(logits, axis=-1), batch["label"], num_classes)
         if axis_name is not None:
             cm = jax.lax.psum(cm, axis_name)

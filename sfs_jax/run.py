@@ -35,6 +35,7 @@ NEUTRAL_KEYS = frozenset({
     "data.root", "data.num_workers", "data.prefetch", "data.read_threads",
     "train.progress", "train.log_every", "train.eval_every", "train.checkpoint_every",
     "train.keep", "train.max_minutes", "train.extend", "train.extensions", "eval.num_vis",
+    "eval.fold_batch_norm",
     "model.scratch_warning",
 })
 
@@ -53,6 +54,12 @@ class Run:
     @property
     def class_names(self) -> list[str]:
         return list(self.class_table.names)
+
+
+def fold_batch_norm(config: Any) -> bool:
+    """``eval.fold_batch_norm`` (absent from configs written before it: the schema's default)."""
+    value = config.eval.get("fold_batch_norm", config_lib.base_config().eval.fold_batch_norm)
+    return bool(value)
 
 
 def compute_dtype(train_config: Any) -> Any:
@@ -135,13 +142,15 @@ def build_run(config: ml_collections.ConfigDict, *, seeds: Sequence[int] | None 
         raise ValueError("train.trainable='dcrm' needs model.dcrm.enabled=True")
     if len(seeds) == 1:
         engine: Any = parallel.create_engine(config.parallel, model=model, tx=tx,
-                                             train_config=config.train, num_classes=num_classes)
+                                             train_config=config.train, num_classes=num_classes,
+                                             fold_batch_norm=fold_batch_norm(config))
         state = states[0]
     else:
         engine = seeds_lib.create_seed_engine(len(seeds), model=model, tx=tx,
                                               train_config=config.train, num_classes=num_classes,
                                               grad_accum=int(config.parallel.grad_accum),
-                                              batching=config.train.seed_batching)
+                                              batching=config.train.seed_batching,
+                                              fold_batch_norm=fold_batch_norm(config))
         state = seeds_lib.stack_trees(states)
     if abstract:
         sharding = getattr(engine, "replicated", None)

@@ -29,6 +29,7 @@ import numpy as np
 
 from sfs_jax import step as step_lib
 from sfs_jax.metrics import confusion_matrix
+from sfs_jax.models import fold
 
 PyTree = Any
 SEED_BATCHING = ("vmap", "map")
@@ -97,14 +98,18 @@ def over_seeds(fn: Callable[..., Any], batching: str, in_axes: tuple = (0, 0, 0)
 
 def create_seed_engine(num_seeds: int, *, model: Any, tx: Any, train_config: Any,
                        num_classes: int, grad_accum: int = 1,
-                       batching: str = "vmap") -> SeedEngine:
+                       batching: str = "vmap", fold_batch_norm: bool = False) -> SeedEngine:
+    """Vmapped (or mapped) train and eval steps of ``num_seeds`` seeds; ``fold_batch_norm``
+    folds BatchNorms into their convolutions in the eval step only."""
     if getattr(model, "axis_name", None) is not None:
         raise ValueError("train.num_seeds > 1 needs parallel.mode='jit' (no BatchNorm axis_name)")
     step = functools.partial(step_lib.train_step, model=model, tx=tx, train_config=train_config,
                              grad_accum=grad_accum)
 
+    forward = fold.eval_apply(model, fold_batch_norm)
+
     def evaluate(state, batch):
-        logits = model.apply(state.variables, batch["image"], train=False)
+        logits = forward(state.variables, batch["image"])
         pred = jnp.argmax(logits, axis=-1).astype(jnp.int32)
         return confusion_matrix(pred, batch["label"], num_classes), pred
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from sfs_jax import files
 from sfs_jax.classes import ClassTable
+from sfs_jax.models import fold
 
 SIDECAR_SUFFIX = ".json"
 OUTPUTS = {"scores": "float32 [N, H, W, C], softmax over classes",
@@ -24,13 +25,17 @@ class ExportError(RuntimeError):
     """An artefact that cannot be written, read or converted; the message names the file."""
 
 
-def inference_function(model: Any, variables: Any) -> Callable[[jax.Array], tuple[jax.Array, ...]]:
+def inference_function(model: Any, variables: Any, fold_batch_norm: bool = False
+                       ) -> Callable[[jax.Array], tuple[jax.Array, ...]]:
     """``images uint8 [N,H,W,3] RGB -> (softmax scores, int32 ids)`` with ``variables`` closed
-    over as constants (so the artefact carries its weights) and BatchNorm in eval mode."""
+    over as constants (so the artefact carries its weights) and BatchNorm in eval mode, folded
+    into the convolutions (at trace time, so the artefact holds folded weights) when
+    ``fold_batch_norm``."""
     variables = jax.device_get(variables)
+    apply = fold.eval_apply(model, fold_batch_norm)
 
     def fn(images: jax.Array) -> tuple[jax.Array, jax.Array]:
-        logits = model.apply(variables, images, train=False)
+        logits = apply(variables, images)
         return jax.nn.softmax(logits, axis=-1), jnp.argmax(logits, axis=-1).astype(jnp.int32)
 
     return fn

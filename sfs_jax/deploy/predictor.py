@@ -36,6 +36,7 @@ import numpy as np
 
 from sfs_jax.classes import ClassTable
 from sfs_jax.deploy import traversability as trav
+from sfs_jax.models import fold
 
 COLORS = ("rgb", "bgr")
 Size = tuple[int, int]
@@ -68,12 +69,14 @@ def _to_uint8(x: jax.Array) -> jax.Array:
     return jnp.clip(jnp.round(x), 0, 255).astype(jnp.uint8)
 
 
-def model_forward(model: Any) -> Forward:
+def model_forward(model: Any, fold_batch_norm: bool = False) -> Forward:
     """A Flax :class:`~sfs_jax.models.SegmentationModel` in eval mode as a :data:`Forward`:
-    ids are the argmax of the logits (not of rounded probabilities)."""
+    ids are the argmax of the logits (not of rounded probabilities). ``fold_batch_norm`` folds
+    BatchNorms into their convolutions (:mod:`sfs_jax.models.fold`)."""
+    apply = fold.eval_apply(model, fold_batch_norm)
 
     def forward(variables: Any, images: jax.Array, need_scores: bool):
-        logits = model.apply(variables, images, train=False)
+        logits = apply(variables, images)
         ids = jnp.argmax(logits, axis=-1)
         return (jax.nn.softmax(logits, axis=-1) if need_scores else None), ids
 
@@ -86,13 +89,14 @@ class Predictor:
     ``Predictor(model, variables, class_table)`` wraps a Flax model and its
     ``{'params', 'batch_stats'}``; ``resize_to`` is the default network resolution (``None``:
     run at the input's own size); ``policy`` the traversability policy (see
-    :mod:`sfs_jax.deploy.traversability`; ``None``: the default policy for this class table).
+    :mod:`sfs_jax.deploy.traversability`; ``None``: the default policy for this class table);
+    ``fold_batch_norm`` folds BatchNorms into their convolutions (predictions and exports).
     """
 
     def __init__(self, model: Any, variables: Any, class_table: ClassTable, *,
                  resize_to: Size | None = None, policy: Any = None,
-                 info: Mapping[str, Any] | None = None) -> None:
-        self._setup(model_forward(model), jax.device_put(variables), class_table,
+                 info: Mapping[str, Any] | None = None, fold_batch_norm: bool = False) -> None:
+        self._setup(model_forward(model, fold_batch_norm), jax.device_put(variables), class_table,
                     resize_to=resize_to, policy=policy, info=info)
         self.model = model
 
@@ -130,7 +134,7 @@ class Predictor:
         info = {"workdir": str(workdir), "checkpoint": str(checkpoint),
                 "step": int(jax.device_get(state.step)), "model": run.config.model.to_dict()}
         return cls(run.model, variables, run.class_table, resize_to=resize_to, policy=policy,
-                   info=info)
+                   info=info, fold_batch_norm=run_lib.fold_batch_norm(run.config))
 
     @classmethod
     def from_export(cls, path: str | Path, *, policy: Any = None) -> Predictor:
