@@ -159,8 +159,9 @@ def segmentation_loss(logits: jax.Array, aux: Sequence[jax.Array], labels: jax.A
     main logits, and 'ohem_kept' (fraction of valid pixels OHEM kept in the main loss) with OHEM.
     """
     fn = _loss_fn(train_config)
-    main, kept = fn(logits, labels)
-    aux_losses = [fn(a, labels)[0] for a in aux]
+    with jax.named_scope("loss"):  # profiles group by scope
+        main, kept = fn(logits, labels)
+        aux_losses = [fn(a, labels)[0] for a in aux]
     aux_total = sum(aux_losses, jnp.float32(0.0))
     loss = main + float(train_config["aux_weight"]) * aux_total
     metrics = {

@@ -160,8 +160,9 @@ def train_step(state: TrainState, batch: Batch, rng: jax.Array, *, model: nn.Mod
     if axis_name is not None:
         grads = jax.lax.pmean(grads, axis_name)
         metrics = jax.lax.pmean(metrics, axis_name)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
-    params = optax.apply_updates(state.params, updates)
+    with jax.named_scope("optimizer"):  # profiles group by scope
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
     metrics = dict(metrics)
     metrics["lr"] = lr_schedule(train_config)(state.step)
     metrics["grad_norm"] = optax.tree.norm(grads)

@@ -206,13 +206,16 @@ def _vjp_fwd(x, kernel, strides, padding, dilation, method):
 def _vjp_bwd(strides, padding, dilation, method, residuals, dy):
     x, kernel = residuals
     kh, kw, ci, co = kernel.shape
-    dw = weight_grad_taps(x, dy, (kh, kw), strides, dilation, padding).astype(kernel.dtype)
-    if choose_input_grad(x.shape, kernel.shape, strides) == "xla":
-        _, pullback = jax.vjp(lambda x: _xla_conv(x, kernel, strides, padding, dilation), x)
-        (dx,) = pullback(dy)
-    else:
-        dcols = lax.dot_general(dy, kernel.reshape(kh * kw * ci, co), (((3,), (1,)), ((), ())))
-        dx = col2im(dcols, x.shape, (kh, kw), strides, dilation, padding)
+    with jax.named_scope("conv_dW"):  # scopes name the two halves in profiles
+        dw = weight_grad_taps(x, dy, (kh, kw), strides, dilation, padding).astype(kernel.dtype)
+    with jax.named_scope("conv_dx"):
+        if choose_input_grad(x.shape, kernel.shape, strides) == "xla":
+            _, pullback = jax.vjp(lambda x: _xla_conv(x, kernel, strides, padding, dilation), x)
+            (dx,) = pullback(dy)
+        else:
+            dcols = lax.dot_general(dy, kernel.reshape(kh * kw * ci, co),
+                                    (((3,), (1,)), ((), ())))
+            dx = col2im(dcols, x.shape, (kh, kw), strides, dilation, padding)
     return dx.astype(x.dtype), dw
 
 
@@ -229,6 +232,20 @@ def conv2d(x: jax.Array, kernel: jax.Array, strides: Sequence[int] = (1, 1),
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
     for found in _recorders:
         found.append((tuple(x.shape), tuple(kernel.shape), strides, padding, dilation, groups))
+    with jax.named_scope(conv_scope(x.shape, kernel.shape, strides)):
+        return _conv2d(x, kernel, strides, padding, dilation, groups)
+
+
+def conv_scope(x_shape: Sequence[int], kernel_shape: Sequence[int], strides: Sequence[int]
+               ) -> str:
+    """The name scope of one convolution (``conv3x3s1_64-128_at32x48``): profiles group by it."""
+    kh, kw, ci, co = kernel_shape
+    at = "x".join(str(n) for n in x_shape[1:-1])
+    return f"conv{kh}x{kw}s{strides[0]}_{ci}-{co}_at{at}"
+
+
+def _conv2d(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: Pads,
+            dilation: tuple[int, int], groups: int) -> jax.Array:
     method = _conv_method[0]
     forward = choose_conv(x.shape, kernel.shape, strides, padding, groups, dilation)
     if method == "xla" or groups != 1 or x.ndim != 4:

@@ -54,7 +54,8 @@ def resize(x: jax.Array, size: Sequence[int], method: str = "bilinear") -> jax.A
     h, w = int(size[0]), int(size[1])
     if x.shape[1] == h and x.shape[2] == w:
         return x
-    return jax.image.resize(x, (x.shape[0], h, w, x.shape[3]), method=method, antialias=False)
+    with jax.named_scope("resize"):  # profiles group by scope
+        return jax.image.resize(x, (x.shape[0], h, w, x.shape[3]), method=method, antialias=False)
 
 
 def upsample_nearest(x: jax.Array, factor: int) -> jax.Array:

@@ -81,4 +81,5 @@ def max_pool(x: jax.Array, *, window_shape: Sequence[int], strides: Sequence[int
     window = (int(window_shape[0]), int(window_shape[1]))
     strides = (int(strides[0]), int(strides[1]))
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
-    return _max_pool(x, window, strides, padding)
+    with jax.named_scope("max_pool"):  # profiles group by scope
+        return _max_pool(x, window, strides, padding)
