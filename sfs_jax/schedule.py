@@ -143,7 +143,8 @@ def describe_choice(at: int, steps_before: int, steps: int, train_config: Mappin
                     ) -> str:
     """The two ways to extend, with the learning rates each would start from."""
     last = float(lr_fn(train_config)(at - 1)) if at > 0 else float(train_config["lr"])
+    warmup = int(train_config["warmup"])
     return (f"--config.train.extend=continue (the learning rate goes on decaying from "
             f"{last:.3g} to 0 at step {steps}) or --config.train.extend=restart (a new "
-            f"warm-up of {train_config['warmup']} steps and poly decay from train.lr="
+            f"warm-up of {warmup} step{'' if warmup == 1 else 's'} and poly decay from train.lr="
             f"{float(train_config['lr']):g} over steps {at}–{steps})")

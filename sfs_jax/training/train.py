@@ -271,6 +271,7 @@ def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int,
     iterators = [iter(loader) for loader in group.loaders]
     speed = _Speed(start)
     pace = progress.Pace(start, tc.steps)
+    previous_loss = None
     group.attempt_start = clock()
     if start < tc.steps and group.is_main:
         _say(bar, "compiling the training step (the first step takes longer)…")
@@ -290,8 +291,10 @@ def _train_steps(group: _Group, r: run_lib.Run, state: Any, start: int,
                 first = pace.step_done(done)
                 if group.is_main:
                     _say(bar, f"compiled and ran the first step in {first:.1f} s")
-            else:
-                pace.step_done(done)
+            else:  # one step stays in flight: the pace counts finished steps, not dispatches
+                jax.block_until_ready(previous_loss)
+                pace.step_done(done - 1)
+            previous_loss = m["loss"]
             if _due(done, tc.log_every, last):
                 _log(group, m, done, speed.update(done, images_per_step), bar)
                 _guard(finite, done, group)
