@@ -34,6 +34,32 @@ def filled_variables(net: nn.Module, *args) -> dict:
     return jax.tree_util.tree_map_with_path(fill, shapes)
 
 
+def random_variables(shapes: Any, seed: int = 0, spread: float = 0.1,
+                     var_range: tuple[float, float] = (0.5, 1.5)) -> Any:
+    """Realistic random values for a variables tree of shapes: He-scaled kernels, BatchNorm
+    scales 1 ± ``spread``, variances in ``var_range``, biases and means ± ``spread``.
+
+    Filling ``jax.eval_shape(model.init, …)`` this way avoids compiling ``init`` (slow on CPU) and
+    makes every parameter non-zero, DCRM's zero-initialised last layer included (and no
+    BatchNorm an identity).
+    """
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        name, shape = path[-1].key, leaf.shape
+        if name == "kernel":
+            value = rng.standard_normal(shape) * np.sqrt(2.0 / max(1, np.prod(shape[:-1])))
+        elif name == "scale":
+            value = 1.0 + spread * rng.standard_normal(shape)
+        elif name == "var":
+            value = rng.uniform(*var_range, shape)
+        else:  # bias, mean, static_filter
+            value = spread * rng.standard_normal(shape)
+        return jnp.asarray(value, jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(fill, shapes)
+
+
 def created_at_odd_size(name: str, dcrm: Any, rngs: Any = None) -> tuple:
     """``((logits, aux), variables)`` shapes of ``create(name, 11, dcrm=dcrm)`` initialised in
     train mode on a 2×67×93 uint8 batch (a size no network stride divides), by ``eval_shape``."""

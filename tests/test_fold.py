@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 
+import _model_helpers
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -19,22 +20,8 @@ C = 5
 
 
 def random_variables(shapes, seed: int = 0):
-    """He-scaled kernels and random BatchNorm statistics (so no BatchNorm is an identity)."""
-    rng = np.random.default_rng(seed)
-
-    def fill(path, leaf):
-        name, shape = path[-1].key, leaf.shape
-        if name == "kernel":
-            value = rng.standard_normal(shape) * np.sqrt(2.0 / max(1, np.prod(shape[:-1])))
-        elif name == "scale":
-            value = 1.0 + 0.3 * rng.standard_normal(shape)
-        elif name == "var":
-            value = rng.uniform(0.3, 2.0, shape)
-        else:  # bias, mean, static_filter
-            value = 0.3 * rng.standard_normal(shape)
-        return jnp.asarray(value, jnp.float32)
-
-    return jax.tree_util.tree_map_with_path(fill, shapes)
+    """Random BatchNorm statistics wide enough that no BatchNorm is near an identity."""
+    return _model_helpers.random_variables(shapes, seed, spread=0.3, var_range=(0.3, 2.0))
 
 
 def setup(model, h: int = 32, w: int = 48, batch: int = 2):
@@ -51,7 +38,17 @@ def assert_same_logits(model, variables, x):
                                atol=1e-4 * scale)
 
 
-@pytest.mark.parametrize("name", models.model_names())
+#: The library's own networks (the registry also holds the test suite's stand-ins, registered by
+#: whichever test module a worker imported first, and those have no Conv → BatchNorm to fold).
+LIBRARY_NETWORKS = tuple(n for n in models.model_names()
+                         if models.MODELS[n].__module__.startswith("sfs_jax."))
+
+
+def test_the_library_networks_are_all_there():
+    assert {"bisenet", "swiftnet", "afpnet"} <= set(LIBRARY_NETWORKS)
+
+
+@pytest.mark.parametrize("name", LIBRARY_NETWORKS)
 def test_folded_eval_equals_plain_eval_for_every_network(name):
     model = models.create(name, C, width=16)
     variables, x = setup(model)

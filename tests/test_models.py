@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
-from _model_helpers import StandInNet
+from _model_helpers import StandInNet, random_variables
 
 from sfs_jax import config, models
 from sfs_jax.models import DCRMConfig, SegmentationModel, create, create_from_config, register
@@ -23,30 +23,6 @@ C = 11
 
 
 # ---------------------------------------------------------------- helpers
-def random_variables(shapes, seed: int = 0):
-    """Realistic random values for a variables tree of shapes (He-scaled kernels, BN near 1).
-
-    Filling ``jax.eval_shape(model.init, …)`` this way avoids compiling ``init`` (slow on CPU) and
-    makes every parameter non-zero, DCRM's zero-initialised last layer included.
-    """
-    rng = np.random.default_rng(seed)
-
-    def fill(path, leaf):
-        name = path[-1].key
-        shape = leaf.shape
-        if name == "kernel":
-            value = rng.standard_normal(shape) * np.sqrt(2.0 / np.prod(shape[:-1]))
-        elif name == "scale":
-            value = 1.0 + 0.1 * rng.standard_normal(shape)
-        elif name == "var":
-            value = rng.uniform(0.5, 1.5, shape)
-        else:  # bias, mean, static_filter
-            value = 0.1 * rng.standard_normal(shape)
-        return jnp.asarray(value, jnp.float32)
-
-    return jax.tree_util.tree_map_with_path(fill, shapes)
-
-
 def shapes_of(model, h: int, w: int, batch: int = 1):
     x = jax.ShapeDtypeStruct((batch, h, w, 3), jnp.uint8)
     return jax.eval_shape(model.init, jax.random.key(0), x), x
