@@ -40,3 +40,12 @@ def test_a_convs_forward_and_both_gradients_are_told_apart(method):
 def test_apportion_puts_both_frameworks_in_step_time():
     result = {"groups": {"conv forward": 300.0, "rest": 100.0}, "step_wall_ms": 200.0}
     assert step_profile.apportion(result) == {"conv forward": 150.0, "rest": 50.0}
+
+
+def test_a_gradient_convolution_without_metadata_is_named_by_its_kernels_shape():
+    key = step_profile.conv_key(3, 3, 8, 16, 10, 12)
+    kernels = {(3, 3, 8, 16): key}
+    dw = {"opcode": "convolution", "shape": "f32[16,3,3,8]{3,2,1,0}", "op_names": []}
+    dx = {"opcode": "convolution", "shape": "f32[2,10,12,8]{3,2,1,0}", "op_names": []}
+    assert step_profile.classify_jax(dw, kernels) == ("conv backward dW", key)
+    assert step_profile.classify_jax(dx, kernels) == ("conv backward dx", None)

@@ -104,8 +104,24 @@ def conv_key(kh: int, kw: int, ci: int, co: int, h: int, w: int) -> str:
     return f"{kh}x{kw} {ci}→{co} @{h}x{w}"
 
 
-def classify_jax(info: dict[str, Any]) -> tuple[str, str | None]:
-    """(group, conv shape key or None) of one HLO instruction, from its name scopes."""
+def conv_kernels(hlo: dict[str, dict[str, Any]]) -> dict[tuple[int, ...], str]:
+    """Every scoped convolution's kernel dimensions (sorted) → its shape key: XLA's rewrites of
+    a convolution's gradient often drop the metadata, and the kernel's shape still names it."""
+    kernels: dict[tuple[int, ...], str] = {}
+    for info in hlo.values():
+        for name in info["op_names"]:
+            m = _SCOPE.search(name)
+            if m:
+                kh, kw, _, ci, co, h, w = (int(g) for g in m.groups())
+                kernels.setdefault(tuple(sorted((kh, kw, ci, co))), conv_key(kh, kw, ci, co, h, w))
+    return kernels
+
+
+def classify_jax(info: dict[str, Any], kernels: dict[tuple[int, ...], str] | None = None
+                 ) -> tuple[str, str | None]:
+    """(group, conv shape key or None) of one HLO instruction, from its name scopes; a
+    convolution without any (a rewritten gradient) is a dW when its output has a kernel's
+    dimensions (``conv_kernels``), else a dx."""
     names = info["op_names"]
     for name in names:
         m = _SCOPE.search(name)
@@ -123,6 +139,9 @@ def classify_jax(info: dict[str, Any]) -> tuple[str, str | None]:
                 return "conv backward dW", key
             return "conv backward dx", key
         return "conv forward", key
+    if info["opcode"] == "convolution" and not any(_SCOPE.search(n) for n in names):
+        key = (kernels or {}).get(tuple(sorted(_dims(info["shape"]))))
+        return ("conv backward dW", key) if key else ("conv backward dx", None)
     for group, scope in (("max pool", "max_pool"), ("resize", "resize"),
                          ("loss (OHEM)", "loss"), ("optimiser", "optimizer")):
         marker = re.compile(rf"[/(]{scope}[/)]")  # 'loss' is 'jvp(loss)' under autodiff
@@ -164,6 +183,7 @@ def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
     hlo = parse_hlo(compiled.as_text())
     for name, info in hlo.items():
         info["name"] = name
+    kernels = conv_kernels(hlo)
     for _ in range(2):
         state, _ = compiled(state, batch, key)
         jax.block_until_ready(state)
@@ -186,7 +206,7 @@ def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
         if event.get("ph") != "X" or info is None:
             continue
         ms = float(event.get("dur", 0.0)) / 1e3 / steps
-        group, key_ = classify_jax(info)
+        group, key_ = classify_jax(info, kernels)
         groups[group] += ms
         if key_ is not None:
             shapes[key_]["forward" if group == "conv forward" else "backward"] += ms
