@@ -49,3 +49,6 @@ def test_a_gradient_convolution_without_metadata_is_named_by_its_kernels_shape()
     dx = {"opcode": "convolution", "shape": "f32[2,10,12,8]{3,2,1,0}", "op_names": []}
     assert step_profile.classify_jax(dw, kernels) == ("conv backward dW", key)
     assert step_profile.classify_jax(dx, kernels) == ("conv backward dx", None)
+    fused = {"opcode": "fusion", "shape": "f32[16,3,3,8]{3,2,1,0}", "op_names": [],
+             "inner_ops": [dw]}
+    assert step_profile.classify_jax(fused, kernels) == ("conv backward dW", key)

@@ -120,8 +120,8 @@ def conv_kernels(hlo: dict[str, dict[str, Any]]) -> dict[tuple[int, ...], str]:
 def classify_jax(info: dict[str, Any], kernels: dict[tuple[int, ...], str] | None = None
                  ) -> tuple[str, str | None]:
     """(group, conv shape key or None) of one HLO instruction, from its name scopes; a
-    convolution without any (a rewritten gradient) is a dW when its output has a kernel's
-    dimensions (``conv_kernels``), else a dx."""
+    convolution without any (a rewritten gradient, alone or in a fusion) is a dW when its output
+    has a kernel's dimensions (``conv_kernels``), else a dx."""
     names = info["op_names"]
     for name in names:
         m = _SCOPE.search(name)
@@ -139,8 +139,9 @@ def classify_jax(info: dict[str, Any], kernels: dict[tuple[int, ...], str] | Non
                 return "conv backward dW", key
             return "conv backward dx", key
         return "conv forward", key
-    if info["opcode"] == "convolution" and not any(_SCOPE.search(n) for n in names):
-        key = (kernels or {}).get(tuple(sorted(_dims(info["shape"]))))
+    convs = [o for o in (info, *info.get("inner_ops", ())) if o["opcode"] == "convolution"]
+    if convs and not any(_SCOPE.search(n) for n in names):  # also inside a (YNNPACK) fusion
+        key = (kernels or {}).get(tuple(sorted(_dims(convs[0]["shape"]))))
         return ("conv backward dW", key) if key else ("conv backward dx", None)
     for group, scope in (("max pool", "max_pool"), ("resize", "resize"),
                          ("loss (OHEM)", "loss"), ("optimiser", "optimizer")):
