@@ -156,9 +156,21 @@ def classify_jax(info: dict[str, Any], kernels: dict[tuple[int, ...], str] | Non
 
 
 # ---------------------------------------------------------------------------------- workers
-def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
-    import functools
+def _tally(items: Any, steps: int, extra: dict[str, Any]) -> dict[str, Any]:
+    """One worker's result from ``(µs, group, conv shape key or None)`` over ``steps`` steps."""
+    groups: dict[str, float] = collections.defaultdict(float)
+    shapes: dict[str, dict[str, float]] = collections.defaultdict(
+        lambda: collections.defaultdict(float))
+    for us, group, key in items:
+        ms = us / 1e3 / steps
+        groups[group] += ms
+        if key is not None:
+            shapes[key]["forward" if group == "conv forward" else "backward"] += ms
+    return {**extra, "groups": dict(groups),
+            "conv_shapes": {k: dict(v) for k, v in shapes.items()}}
 
+
+def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
     import jax
     import jax.numpy as jnp
     try:
@@ -166,21 +178,13 @@ def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
     except ImportError:
         sys.exit("step_profile: reading JAX's trace needs xprof (pip install xprof)")
 
-    from sfs_jax import optim
-    from sfs_jax import step as step_lib
     from sfs_jax.benchmarks import torch_compare as tc
-    from sfs_jax.models import layers
 
     _, b, h, w = tc.CASES[case]
     model, state, images, labels = tc._case_inputs("train", b, h, w)
     batch = {"image": jnp.asarray(images), "label": jnp.asarray(labels)}
-    cfg = tc.train_config()
-    fn = jax.jit(functools.partial(step_lib.train_step, model=model,
-                                   tx=optim.make_optimizer(cfg.train), train_config=cfg.train),
-                 donate_argnums=(0,))
     key = jax.random.key(1)
-    with layers.conv_method(method):
-        compiled = fn.lower(state, batch, key).compile()
+    compiled = tc.compile_train_step(model, state, batch, method)
     hlo = parse_hlo(compiled.as_text())
     for name, info in hlo.items():
         info["name"] = name
@@ -199,20 +203,10 @@ def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
         data, _ = raw_to_tool_data.xspace_to_tool_data([path], "trace_viewer@", {})
     events = json.loads(data)
     events = events["traceEvents"] if isinstance(events, dict) else events
-    groups: dict[str, float] = collections.defaultdict(float)
-    shapes: dict[str, dict[str, float]] = collections.defaultdict(
-        lambda: collections.defaultdict(float))
-    for event in events:
-        info = hlo.get(event.get("name", ""))
-        if event.get("ph") != "X" or info is None:
-            continue
-        ms = float(event.get("dur", 0.0)) / 1e3 / steps
-        group, key_ = classify_jax(info, kernels)
-        groups[group] += ms
-        if key_ is not None:
-            shapes[key_]["forward" if group == "conv forward" else "backward"] += ms
-    return {"framework": "jax", "conv_method": method, "step_wall_ms": 1e3 * wall,
-            "groups": dict(groups), "conv_shapes": {k: dict(v) for k, v in shapes.items()}}
+    thunks = ((float(e.get("dur", 0.0)), *classify_jax(hlo[e["name"]], kernels))
+              for e in events if e.get("ph") == "X" and e.get("name", "") in hlo)
+    return _tally(thunks, steps, {"framework": "jax", "conv_method": method,
+                                  "step_wall_ms": 1e3 * wall})
 
 
 _TORCH_GROUPS = (
@@ -235,7 +229,7 @@ def _torch_group(event: Any) -> str:
     node = event
     while node is not None:
         for marker, group in _TORCH_GROUPS:
-            if node.name.startswith(marker) or marker in node.name:
+            if marker in node.name:
                 return group
         node = node.cpu_parent
     return "rest"
@@ -256,40 +250,12 @@ def _torch_conv_key(event: Any) -> str | None:
 
 
 def _torch_worker(case: str, steps: int) -> dict[str, Any]:
-    import jax.numpy as jnp
-    import numpy as np
     import torch
-    import torch.nn.functional as F
-    from torch.profiler import ProfilerActivity, profile, record_function
+    from torch.profiler import ProfilerActivity, profile
 
-    from sfs_jax.benchmarks import torch_bisenet
     from sfs_jax.benchmarks import torch_compare as tc
-    from sfs_jax.models.layers import normalize_images
 
-    _, b, h, w = tc.CASES[case]
-    _, state, images, labels = tc._case_inputs("train", b, h, w)
-    net = torch_bisenet.build_bisenet(tc.NUM_CLASSES, output="native")
-    torch_bisenet.load_flax_variables(net, state.variables)
-    x = torch.from_numpy(np.array(normalize_images(jnp.asarray(images)))
-                         ).permute(0, 3, 1, 2).contiguous()
-    y = torch.from_numpy(labels.astype("int64"))
-    decay = [p for n, p in net.named_parameters() if n.endswith("weight") and p.ndim == 4]
-    ids = {id(p) for p in decay}
-    opt = torch.optim.SGD([{"params": decay, "weight_decay": 5e-4},
-                           {"params": [p for p in net.parameters() if id(p) not in ids]}],
-                          lr=0.01, momentum=0.9)
-    net.train()
-
-    def step() -> None:
-        opt.zero_grad(set_to_none=True)
-        logits, aux = net(x)
-        with record_function("ohem"):
-            up = [F.interpolate(t, size=(h, w), mode="bilinear", align_corners=False)
-                  for t in (logits, *aux)]
-            loss = sum(tc.torch_ohem(torch, t, y) for t in up)
-        loss.backward()
-        opt.step()
-
+    step = tc.worker_fns("torch", case)["torch"]  # the loss runs under record_function("ohem")
     for _ in range(2):
         step()
     start = time.perf_counter()
@@ -297,33 +263,16 @@ def _torch_worker(case: str, steps: int) -> dict[str, Any]:
         for _ in range(steps):
             step()
     wall = (time.perf_counter() - start) / steps
-    groups: dict[str, float] = collections.defaultdict(float)
-    shapes: dict[str, dict[str, float]] = collections.defaultdict(
-        lambda: collections.defaultdict(float))
-    for event in prof.events():
-        ms = event.self_cpu_time_total / 1e3 / steps
-        if ms <= 0:
-            continue
-        group = _torch_group(event)
-        if group == "resize" and _under(event, "ohem"):
-            group = "resize"  # the heads' upsampling is a resize on both sides
-        groups[group] += ms
-        if group.startswith("conv"):
-            key_ = _torch_conv_key(event)
-            if key_ is not None:
-                shapes[key_]["forward" if group == "conv forward" else "backward"] += ms
-    return {"framework": "torch", "step_wall_ms": 1e3 * wall, "groups": dict(groups),
-            "conv_shapes": {k: dict(v) for k, v in shapes.items()},
-            "threads": torch.get_num_threads()}
 
+    def operators() -> Any:
+        for event in prof.events():
+            if event.self_cpu_time_total > 0:
+                group = _torch_group(event)
+                key = _torch_conv_key(event) if group.startswith("conv") else None
+                yield event.self_cpu_time_total, group, key
 
-def _under(event: Any, name: str) -> bool:
-    node = event.cpu_parent
-    while node is not None:
-        if node.name == name:
-            return True
-        node = node.cpu_parent
-    return False
+    return _tally(operators(), steps, {"framework": "torch", "step_wall_ms": 1e3 * wall,
+                                       "threads": torch.get_num_threads()})
 
 
 # ------------------------------------------------------------------------------------ report

@@ -115,9 +115,10 @@ def torch_train_step(torch: Any, net: Any, images: Any, labels: Any) -> Callable
     def step() -> Any:
         opt.zero_grad(set_to_none=True)
         logits, aux = net(images)
-        up = [F.interpolate(t, size=size, mode="bilinear", align_corners=False)
-              for t in (logits, *aux)]
-        loss = sum(torch_ohem(torch, t, labels) for t in up)
+        with torch.profiler.record_function("ohem"):  # benchmarks.step_profile groups by it
+            up = [F.interpolate(t, size=size, mode="bilinear", align_corners=False)
+                  for t in (logits, *aux)]
+            loss = sum(torch_ohem(torch, t, labels) for t in up)
         loss.backward()
         opt.step()
         return float(loss.item())
@@ -136,9 +137,9 @@ def torch_eval(torch: Any, net: Any, images: Any) -> Callable[[], Any]:
 
 
 # ------------------------------------------------------------------------------------ our side
-def jax_train_step(model: Any, state: Any, batch: dict, method: str = "auto"
-                   ) -> Callable[[], Any]:
-    """A closure running one jitted, state-donating ``step.train_step`` (the trainer's step)."""
+def compile_train_step(model: Any, state: Any, batch: dict, method: str = "auto") -> Any:
+    """``step.train_step`` jitted with the state donated (the trainer's step), compiled with
+    the convolution formulation ``method``; called as ``compiled(state, batch, key)``."""
     from sfs_jax import optim
     from sfs_jax import step as step_lib
     from sfs_jax.models import layers
@@ -147,10 +148,16 @@ def jax_train_step(model: Any, state: Any, batch: dict, method: str = "auto"
     tx = optim.make_optimizer(cfg.train)
     fn = jax.jit(functools.partial(step_lib.train_step, model=model, tx=tx,
                                    train_config=cfg.train), donate_argnums=(0,))
+    with layers.conv_method(method):
+        return fn.lower(state, batch, jax.random.key(1)).compile()
+
+
+def jax_train_step(model: Any, state: Any, batch: dict, method: str = "auto"
+                   ) -> Callable[[], Any]:
+    """A closure running one jitted, state-donating ``step.train_step`` (the trainer's step)."""
     holder = {"state": jax.tree_util.tree_map(jnp.copy, state)}
     key = jax.random.key(1)
-    with layers.conv_method(method):
-        compiled = fn.lower(holder["state"], batch, key).compile()
+    compiled = compile_train_step(model, holder["state"], batch, method)
 
     def step() -> Any:
         holder["state"], metrics = compiled(holder["state"], batch, key)
