@@ -1,4 +1,4 @@
-"""What a trained DCRM's two filter parts each do (issue 17's mechanism question, end to end).
+"""What a trained DCRM's two filter parts each do (the study's mechanism question, end to end).
 
 DCRM's per-pixel filter is ``W(x) = h(x)·K + b`` (``FilterHead``: the generator's features ``h``,
 its last layer's kernel ``K`` and bias ``b``). Over a split's pixels it splits into the one

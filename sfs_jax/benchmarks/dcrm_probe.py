@@ -1,5 +1,5 @@
 """The DCRM probe on cached scores: a trained vanilla net's logits computed once, DCRM variants
-trained on them alone (issue 17, the cheap form of ``experiments/dcrm_probe.py``).
+trained on them alone (the cheap form of ``experiments/dcrm_probe.py``).
 
 The vanilla network (``--workdir``, its best checkpoint) runs once, in inference mode, over
 ``--train-scenes`` training scenes and ``--val-scenes`` val scenes of its own config; its float

@@ -1,4 +1,4 @@
-"""How thick are curbs and braille blocks in the synthetic scenes, per scene size? (issue 17)
+"""How thick are curbs and braille blocks in the synthetic scenes, per scene size?
 
 Vertical thickness: in every image column, the length in pixels of each maximal run of one class
 (a curb seen from a low camera is a horizontal band, so its thickness is vertical). Reported per

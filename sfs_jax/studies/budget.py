@@ -1,7 +1,7 @@
 """Is the budget long enough? Val curves of training runs side by side, and the plateau rule.
 
 A budget is long enough when val mIoU has stopped rising: it gains less than ``--tol`` points
-over the last ``--fraction`` of training (issue 17: half a point over the last quarter). The
+over the last ``--fraction`` of training (the study's rule: half a point over the last quarter). The
 gain is the last val mIoU minus the val mIoU at the last evaluation at or before
 ``(1 − fraction) · last step``; a run whose curve has no evaluation that early is "too short to
 tell". The curves also show per-class val IoU (``--classes``, default the two curbs) where the
