@@ -52,8 +52,8 @@ _BN = re.compile(r"/(?:bn\d*|\w*_bn|BatchNorm_\d+)/")
 
 # ------------------------------------------------------------------------------- HLO parsing
 def parse_hlo(text: str) -> dict[str, dict[str, Any]]:
-    """Every instruction of an HLO module's text: ``{name: {opcode, shape, op_names, calls}}``,
-    a fusion's ``op_names`` including those of its fused computation."""
+    """Every instruction of an HLO module's text: ``{name: {name, opcode, shape, op_names,
+    calls}}``, a fusion's ``op_names`` including those of its fused computation."""
     instructions: dict[str, dict[str, Any]] = {}
     computations: dict[str, list[str]] = collections.defaultdict(list)
     current = None
@@ -70,7 +70,7 @@ def parse_hlo(text: str) -> dict[str, dict[str, Any]]:
         op = re.match(r"([a-z][\w\-]*)\(", after)
         calls = re.findall(r"calls=%?([\w.\-]+)", after)
         names = re.findall(r'op_name="([^"]*)"', after)
-        instructions[name] = {"opcode": op.group(1) if op else "?", "shape": shape,
+        instructions[name] = {"name": name, "opcode": op.group(1) if op else "?", "shape": shape,
                               "op_names": names, "calls": calls}
         computations[current].append(name)
     for info in instructions.values():
@@ -150,7 +150,7 @@ def classify_jax(info: dict[str, Any], kernels: dict[tuple[int, ...], str] | Non
             return group, None
     if any(_BN.search(n + "/") for n in names):
         return "BatchNorm", None
-    if info["opcode"] in ("transpose", "copy") or "transpose_copy" in info.get("name", ""):
+    if info["opcode"] in ("transpose", "copy") or "transpose_copy" in info["name"]:
         return "transposes/copies", None
     return "rest", None
 
@@ -186,8 +186,6 @@ def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
     key = jax.random.key(1)
     compiled = tc.compile_train_step(model, state, batch, method)
     hlo = parse_hlo(compiled.as_text())
-    for name, info in hlo.items():
-        info["name"] = name
     kernels = conv_kernels(hlo)
     for _ in range(2):
         state, _ = compiled(state, batch, key)
