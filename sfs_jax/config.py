@@ -117,10 +117,11 @@ def base_config() -> ml_collections.ConfigDict:
     c.eval.num_vis = 4  # validation images in the prediction grid
     c.eval.split = "val"  # split evaluated at the end of training (eval.json)
     # fold each eval-mode BatchNorm into the convolution before it (evaluation, predict, export;
-    # never training): the same logits within float32 rounding (sfs_jax/models/fold.py). Off by
-    # default: where the weights are arguments of the compiled step (evaluation, Predictor) they
-    # are rescaled on every call, which costs more than it saves on small frames on a CPU
-    # (python -m sfs_jax.benchmarks.fold_bn); an export folds its constant weights once.
+    # never training): the same logits within float32 rounding (sfs_jax/models/fold.py). A
+    # Predictor folds once per compiled input size and an export its constant weights, both
+    # faster on a CPU; the evaluation's compiled step takes the weights as arguments and rescales
+    # them on every call, which costs more than it saves on small frames, so it is off by
+    # default (python -m sfs_jax.benchmarks.fold_bn).
     c.eval.fold_batch_norm = False
     return c
 

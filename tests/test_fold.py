@@ -151,3 +151,28 @@ def test_export_function_holds_folded_weights_and_the_predictor_agrees():
     predictor = Predictor(model, variables, table, fold_batch_norm=True)
     ids = predictor.predict(np.asarray(x[0]))
     assert (ids == np.asarray(f_ids[0])).mean() > 0.999
+
+
+def test_the_predictor_folds_once_per_input_signature_and_agrees_with_the_plain_one():
+    from sfs_jax.classes import ClassInfo, ClassTable
+    from sfs_jax.deploy.predictor import Predictor
+
+    model = models.create("bisenet", C, width=16)
+    variables, x = setup(model, batch=1)
+    table = ClassTable("t", tuple(ClassInfo(i, f"c{i}", (i, i, i), i % 2 == 0) for i in range(C)))
+    plain = Predictor(model, variables, table)
+    folded = Predictor(model, variables, table, fold_batch_norm=True)
+    frame = np.asarray(x[0])
+    # resized inside the pipeline: the pairs are found at the network's 24×40 input
+    p_ids, p_scores = plain.predict(frame, return_scores=True, resize_to=(24, 40))
+    f_ids, f_scores = folded.predict(frame, return_scores=True, resize_to=(24, 40))
+    np.testing.assert_allclose(f_scores, p_scores, atol=1e-4)
+    assert (f_ids == p_ids).mean() > 0.999
+    fn, weights = folded.compile_with_weights((1, *frame.shape), resize_to=(24, 40),
+                                              return_scores=True)
+    leaves = jax.tree_util.tree_leaves
+    assert fold.FOLDED in weights and not leaves(weights["batch_stats"])  # BiSeNet: all fold
+    assert leaves(variables["batch_stats"])
+    assert "rsqrt" not in fn.as_text()  # the compiled call takes folded weights: no BatchNorm
+    assert "rsqrt" in plain.compile((1, *frame.shape), resize_to=(24, 40),
+                                    return_scores=True).as_text()

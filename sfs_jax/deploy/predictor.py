@@ -69,11 +69,17 @@ def _to_uint8(x: jax.Array) -> jax.Array:
     return jnp.clip(jnp.round(x), 0, 255).astype(jnp.uint8)
 
 
-def model_forward(model: Any, fold_batch_norm: bool = False) -> Forward:
+def model_forward(model: Any, fold_batch_norm: bool = False,
+                  pairs: tuple[fold.FoldPair, ...] | None = None) -> Forward:
     """A Flax :class:`~sfs_jax.models.SegmentationModel` in eval mode as a :data:`Forward`:
     ids are the argmax of the logits (not of rounded probabilities). ``fold_batch_norm`` folds
-    BatchNorms into their convolutions (:mod:`sfs_jax.models.fold`)."""
-    apply = fold.eval_apply(model, fold_batch_norm)
+    BatchNorms into their convolutions (:mod:`sfs_jax.models.fold`) inside the call; with
+    ``pairs`` the variables passed in are already folded (:func:`fold.fold_variables`)."""
+    if pairs is not None:
+        def apply(variables: Any, images: jax.Array) -> jax.Array:
+            return fold.apply_folded(model, variables, pairs, images, train=False)
+    else:
+        apply = fold.eval_apply(model, fold_batch_norm)
 
     def forward(variables: Any, images: jax.Array, need_scores: bool):
         logits = apply(variables, images)
@@ -90,15 +96,18 @@ class Predictor:
     ``{'params', 'batch_stats'}``; ``resize_to`` is the default network resolution (``None``:
     run at the input's own size); ``policy`` the traversability policy (see
     :mod:`sfs_jax.deploy.traversability`; ``None``: the default policy for this class table);
-    ``fold_batch_norm`` folds BatchNorms into their convolutions (predictions and exports).
+    ``fold_batch_norm`` folds BatchNorms into their convolutions (predictions and exports),
+    once per compiled input signature: the compiled pipeline takes the folded weights, so no
+    call pays for the folding (``python -m sfs_jax.benchmarks.fold_bn``, "folded once").
     """
 
     def __init__(self, model: Any, variables: Any, class_table: ClassTable, *,
                  resize_to: Size | None = None, policy: Any = None,
                  info: Mapping[str, Any] | None = None, fold_batch_norm: bool = False) -> None:
-        self._setup(model_forward(model, fold_batch_norm), jax.device_put(variables), class_table,
+        self._setup(model_forward(model), jax.device_put(variables), class_table,
                     resize_to=resize_to, policy=policy, info=info)
         self.model = model
+        self.fold_batch_norm = bool(fold_batch_norm)
 
     def _setup(self, forward: Forward, params: Any, class_table: ClassTable, *,
                resize_to: Size | None, policy: Any, info: Mapping[str, Any] | None,
@@ -111,7 +120,9 @@ class Predictor:
         self.policy = trav.resolve_policy(policy, class_table)
         self._lut = self.policy.lut(class_table)
         self.info = dict(info or {})
-        self._compiled: dict[tuple, Any] = {}
+        self.fold_batch_norm = False
+        # key -> (compiled pipeline, the variables it takes: folded ones where folding is on)
+        self._compiled: dict[tuple, tuple[Any, Any]] = {}
 
     # -- constructors ----------------------------------------------------------------------------
     @classmethod
@@ -175,16 +186,11 @@ class Predictor:
         """``(shape, dtype, color, resize_to, return_scores)`` of every compiled pipeline."""
         return tuple(self._compiled)
 
-    def _pipeline(self, params: Any, images: jax.Array, *, color: str, size: Size | None,
-                  scores: bool) -> tuple[jax.Array, jax.Array | None]:
+    def _pipeline(self, forward: Forward, params: Any, images: jax.Array, *, color: str,
+                  size: Size | None, scores: bool) -> tuple[jax.Array, jax.Array | None]:
         in_size = (images.shape[1], images.shape[2])
-        x = images[..., ::-1] if color == "bgr" else images
-        if size is not None and size != in_size:
-            x = jax.image.resize(x.astype(jnp.float32), (x.shape[0], *size, 3), "bilinear")
-            x = _to_uint8(x)
-        elif x.dtype != jnp.uint8 and self.fixed_size is not None:
-            x = _to_uint8(x)  # exported modules take uint8
-        probs, ids = self._forward(params, x, scores)
+        x = self._network_input(images, color, size)
+        probs, ids = forward(params, x, scores)
         if size is not None and size != in_size:
             ids = resize_nearest(ids, in_size)
             if probs is not None:
@@ -192,29 +198,62 @@ class Predictor:
                                          "bilinear")
         return ids.astype(jnp.uint8), probs
 
+    def _network_input(self, images: jax.Array, color: str, size: Size | None) -> jax.Array:
+        """The frames as the network sees them: RGB, resized to ``size`` and rounded to uint8."""
+        in_size = (images.shape[1], images.shape[2])
+        x = images[..., ::-1] if color == "bgr" else images
+        if size is not None and size != in_size:
+            x = jax.image.resize(x.astype(jnp.float32), (x.shape[0], *size, 3), "bilinear")
+            x = _to_uint8(x)
+        elif x.dtype != jnp.uint8 and self.fixed_size is not None:
+            x = _to_uint8(x)  # exported modules take uint8
+        return x
+
+    def _forward_for(self, spec: jax.ShapeDtypeStruct, color: str, size: Size | None
+                     ) -> tuple[Forward, Any]:
+        """The network call for inputs like ``spec`` and the variables it takes: with
+        ``fold_batch_norm`` the pairs are found at the network's input shape and the weights
+        folded here, once, instead of inside every call."""
+        if not self.fold_batch_norm:
+            return self._forward, self._params
+        x = jax.eval_shape(lambda images: self._network_input(images, color, size), spec)
+        pairs = fold.find_pairs(self.model, self._params, x, train=False)
+        folded = jax.jit(fold.fold_variables, static_argnums=1)(self._params, pairs)
+        return model_forward(self.model, pairs=pairs), folded
+
     def compile(self, shape: tuple[int, ...], dtype: Any = np.uint8, *, color: str = "rgb",
                 resize_to: Size | None = None, return_scores: bool = False) -> Any:
-        """The compiled pipeline for ``[N, H, W, 3]`` inputs (compiling it once if needed)."""
+        """The compiled pipeline for ``[N, H, W, 3]`` inputs (compiling it once if needed),
+        called as ``fn(weights, images)`` with the weights :meth:`compile_with_weights` gives."""
+        return self.compile_with_weights(shape, dtype, color=color, resize_to=resize_to,
+                                         return_scores=return_scores)[0]
+
+    def compile_with_weights(self, shape: tuple[int, ...], dtype: Any = np.uint8, *,
+                             color: str = "rgb", resize_to: Size | None = None,
+                             return_scores: bool = False) -> tuple[Any, Any]:
+        """``(compiled pipeline, the weights it takes)`` for ``[N, H, W, 3]`` inputs: the
+        model's variables, or their folded form with ``fold_batch_norm``."""
         size = _size(resize_to) or self.resize_to
         if self.fixed_size is not None:
             size = self.fixed_size  # an exported module runs at its own size only
         key = (tuple(int(s) for s in shape), np.dtype(dtype).name, color, size,
                bool(return_scores))
-        fn = self._compiled.get(key)
-        if fn is None:
+        entry = self._compiled.get(key)
+        if entry is None:
             if self.fixed_size is not None and isinstance(self._export_batch, int) \
                     and self._export_batch != shape[0]:
                 raise ValueError(f"{self.info.get('export')} was exported for batch "
                                  f"{self._export_batch}, got {shape[0]} images")
+            spec = jax.ShapeDtypeStruct(key[0], np.dtype(dtype))
+            forward, weights = self._forward_for(spec, color, size)
 
             def pipeline(params, images):
-                return self._pipeline(params, images, color=color, size=size,
+                return self._pipeline(forward, params, images, color=color, size=size,
                                       scores=return_scores)
 
-            spec = jax.ShapeDtypeStruct(key[0], np.dtype(dtype))
-            fn = jax.jit(pipeline).lower(self._params, spec).compile()
-            self._compiled[key] = fn
-        return fn
+            entry = (jax.jit(pipeline).lower(weights, spec).compile(), weights)
+            self._compiled[key] = entry
+        return entry
 
     def predict(self, images: Any, *, color: str = "rgb", return_scores: bool = False,
                 resize_to: Size | None = None) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
@@ -235,9 +274,9 @@ class Predictor:
                              f"{tuple(np.shape(images))}")
         if not (x.dtype == np.uint8 or np.issubdtype(x.dtype, np.floating)):
             raise ValueError(f"images must be uint8 (or float on the 0..255 scale), got {x.dtype}")
-        fn = self.compile(x.shape, x.dtype, color=color, resize_to=resize_to,
-                          return_scores=return_scores)
-        ids, probs = jax.device_get(fn(self._params, x))
+        fn, weights = self.compile_with_weights(x.shape, x.dtype, color=color,
+                                                resize_to=resize_to, return_scores=return_scores)
+        ids, probs = jax.device_get(fn(weights, x))
         if single:
             ids = ids[0]
             probs = None if probs is None else probs[0]
@@ -257,9 +296,12 @@ class Predictor:
             raise ValueError(f"{self.info.get('export')} is already an export")
         variables = jax.device_get(self._params)
         size = self.resize_to if resize_to == "default" else _size(resize_to)
+        # closed-over constants: with folding on, folded at trace time (fold.apply)
+        forward = model_forward(self.model, self.fold_batch_norm)
 
         def fn(images: jax.Array) -> tuple[jax.Array, jax.Array]:
-            ids, probs = self._pipeline(variables, images, color="rgb", size=size, scores=True)
+            ids, probs = self._pipeline(forward, variables, images, color="rgb", size=size,
+                                        scores=True)
             return probs, ids.astype(jnp.int32)
 
         return fn
