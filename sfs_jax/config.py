@@ -18,7 +18,9 @@ import ml_collections
 
 
 def base_config() -> ml_collections.ConfigDict:
-    """The built-in default run: BiSeNet + DCRM on synthetic SFS scenes, small enough for a CPU."""
+    """Every key with its schema value: BiSeNet + DCRM on 64 synthetic SFS scenes, small enough
+    for a CPU. The command line's default run is :func:`get_config` (these values with
+    :data:`DEFAULT_RUN`)."""
     c = ml_collections.ConfigDict()
     c.seed = 0
 
@@ -126,9 +128,26 @@ def base_config() -> ml_collections.ConfigDict:
     return c
 
 
+#: What the built-in default run (``python -m sfs_jax.train`` with no flags) changes in the
+#: schema's values: the best val mIoU of ``experiments/default_run.py`` within five minutes of a
+#: 2-core CPU (docs/BENCHMARKS.md, "The default run"). Unbounded scenes instead of 64 repeated
+#: ones; every key is one that sweep sets, so its runs do not depend on this table.
+DEFAULT_RUN = {
+    "data.source": "synthetic_stream",
+    "data.batch_size": 8,
+    "data.scale_range": (0.75, 1.5),
+    "train.lr": 0.02,
+    "train.steps": 500,
+    "train.eval_every": 100,
+    "train.checkpoint_every": 100,
+    "train.log_every": 50,
+}
+
+
 def get_config() -> ml_collections.ConfigDict:
-    """This module is also a config file (the command line's default ``--config``)."""
-    return base_config()
+    """The built-in default run; this module is also a config file (the command line's default
+    ``--config``). Experiment files and tests start from :func:`base_config` instead."""
+    return apply_overrides(base_config(), DEFAULT_RUN)
 
 
 def call_python_file(path: str | Path, function: str, kind: str) -> Any:

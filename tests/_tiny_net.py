@@ -52,12 +52,14 @@ if "tiny_rel" not in models.MODELS:
 if "tiny_bn" not in models.MODELS:
     models.register("tiny_bn")(TinyBNNet)
 
+# Sets every key of sfs_jax.config.DEFAULT_RUN, so the command line's default file with these
+# overrides is the same config as tiny_config() (tests/test_default_run.py checks it).
 TINY = {
-    "model.name": "tiny_rel", "model.dcrm.enabled": False,
+    "model.name": "tiny_rel", "model.dcrm.enabled": False, "data.source": "synthetic",
     "data.synthetic_size": (16, 16), "data.crop": (16, 16), "data.synthetic_count": 8,
     "data.batch_size": 2, "data.scale_range": (1.0, 1.0), "data.flip": 0.0,
-    "train.steps": 4, "train.warmup": 1, "train.log_every": 1, "train.eval_every": 2,
-    "train.checkpoint_every": 2, "train.progress": False, "train.loss": "ce",
+    "train.steps": 4, "train.warmup": 1, "train.lr": 0.01, "train.log_every": 1,
+    "train.eval_every": 2, "train.checkpoint_every": 2, "train.progress": False, "train.loss": "ce",
     "eval.num_images": 2, "eval.num_vis": 0,
 }
 

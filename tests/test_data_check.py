@@ -69,9 +69,9 @@ def test_check_colour_masks_and_synthetic(tmp_path, capsys):
     assert main(_args(tmp_path, "--config.data.mask_format=color")) == 1
     out = capsys.readouterr().out
     assert "tinted.png" in out and "(9, 9, 9)" in out
-    assert main(["check", "--config.data.synthetic_count=4", "--config.data.synthetic_size=[24,32]",
-                 "--split", "val"]) == 0
-    assert "items: 1 readable" in capsys.readouterr().out
+    assert main(["check", "--config.data.source=synthetic", "--config.data.synthetic_count=4",
+                 "--config.data.synthetic_size=[24,32]", "--split", "val"]) == 0
+    assert "items: 1 readable" in capsys.readouterr().out  # a quarter of the 4 scenes
 
 
 def test_check_missing_root_and_bad_key(tmp_path, capsys):
@@ -87,12 +87,13 @@ def test_preview_and_bench(tmp_path, capsys):
     picture = np.asarray(Image.open(out))
     assert picture.ndim == 3 and picture.shape[0] > 100 and picture.std() > 10
     capsys.readouterr()
-    assert main(["bench", "--workers", "0", "--steps", "1", "--warmup", "1",
-                 "--config.data.synthetic_size=[24,32]", "--config.data.crop=[16,16]",
-                 "--config.data.batch_size=2"]) == 0
-    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
-    assert [r["loader"] for r in rows] == ["plain", "grain"]
-    assert all(r["images_per_s"] > 0 for r in rows) and rows[1]["crop"] == [16, 16]
+    for source in ("synthetic_stream", "synthetic"):  # unbounded (the default run's) and fixed
+        assert main(["bench", "--workers", "0", "--steps", "1", "--warmup", "1",
+                     f"--config.data.source={source}", "--config.data.synthetic_size=[24,32]",
+                     "--config.data.crop=[16,16]", "--config.data.batch_size=2"]) == 0
+        rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+        assert [r["loader"] for r in rows] == ["plain", "grain"]
+        assert all(r["images_per_s"] > 0 for r in rows) and rows[1]["crop"] == [16, 16]
 
 
 def test_check_help_lists_the_config_flags_in_effect(capsys):

@@ -1,0 +1,49 @@
+"""Choosing the built-in default run: scene size, batch, steps and learning rate within 5 minutes.
+
+The default (``python -m sfs_jax.train`` with no flags) is a newcomer's first picture, so it should
+learn the curbs within about five minutes of a 2-core CPU. Each candidate fits that wall-clock
+budget at its own step time (docs/BENCHMARKS.md, "The default run"); all train on unbounded
+synthetic scenes and are judged on the same 64 val scenes of their own size, one seed each:
+
+    python -m sfs_jax.sweep experiments/default_run.py --workdir workdirs/sweeps/default_run
+    python -m sfs_jax.studies.budget workdirs/sweeps/default_run/*/seed=0 --out DIR
+
+Val mIoU decides; test is not looked at. The chosen run is ``CHOSEN``:
+``sfs_jax.config.DEFAULT_RUN`` makes the command line's default equal to its config
+(tests/test_default_run.py).
+"""
+
+CHOSEN = "64x96 b8 lr0.02 500 scale0.75-1.5"
+
+
+def _scenes(size: tuple[int, int], batch: int) -> dict:
+    return {"data.synthetic_size": size, "data.crop": size, "data.batch_size": batch}
+
+
+def get_sweep():
+    return {
+        "name": "default_run",
+        "description": "the built-in default's scene size, batch, steps and learning rate",
+        "base": "sfs_jax/config.py",
+        "fixed": {
+            "data.source": "synthetic_stream",
+            "data.synthetic_count": 64,
+            "data.scale_range": (0.5, 2.0),
+            "train.eval_every": 100,
+            "train.checkpoint_every": 100,
+            "train.log_every": 50,
+        },
+        "runs": {
+            "64x96 b8 lr0.02 500": {**_scenes((64, 96), 8), "train.lr": 0.02, "train.steps": 500},
+            "96x144 b4 lr0.01 500": {**_scenes((96, 144), 4), "train.lr": 0.01, "train.steps": 500},
+            "96x144 b4 lr0.02 500": {**_scenes((96, 144), 4), "train.lr": 0.02, "train.steps": 500},
+            "96x144 b8 lr0.02 260": {**_scenes((96, 144), 8), "train.lr": 0.02, "train.steps": 260},
+            "64x96 b8 lr0.01 500": {**_scenes((64, 96), 8), "train.lr": 0.01, "train.steps": 500},
+            "64x96 b4 lr0.01 800": {**_scenes((64, 96), 4), "train.lr": 0.01, "train.steps": 800},
+            "64x96 b8 lr0.02 500 scale0.75-1.5": {**_scenes((64, 96), 8), "train.lr": 0.02,
+                                                  "train.steps": 500,
+                                                  "data.scale_range": (0.75, 1.5)},
+        },
+        "seeds": [0],
+        "group_by": None,
+    }
