@@ -27,21 +27,18 @@ def _with(data_config: Any, **values: Any) -> ml_collections.ConfigDict:
 def bench_plain(data_config: Any, steps: int, seed: int = 0, source=None) -> dict[str, Any]:
     """The same stream as the loader with 0 workers, produced by a plain loop."""
     from sfs_jax.data import build_source
-    from sfs_jax.data.loader import epoch_permutation, record_rng
-    from sfs_jax.data.synthetic.source import stream_index
+    from sfs_jax.data.loader import record_rng, stream_record
 
     source = source if source is not None else build_source(data_config, "train")
     cfg = AugmentConfig.from_data_config(data_config)
     b = int(data_config.batch_size)
-    unbounded = bool(getattr(source, "unbounded", False))  # no epochs: the loader's stream rule
-    n = 0 if unbounded else len(source)
+    n = 0 if getattr(source, "unbounded", False) else len(source)  # 0: no epochs
     start = time.perf_counter()
     for step in range(steps):
         items = []
         for j in range(b):
             g = step * b + j
-            key = (stream_index(seed, g) if unbounded
-                   else int(epoch_permutation(seed, g // n, n)[g % n]))
+            key = stream_record(seed, g, n)
             items.append(augment(source[key], record_rng(seed, g), cfg))
         np.stack([it["image"] for it in items])
         np.stack([it["label"] for it in items]).astype(np.int32)

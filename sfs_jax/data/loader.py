@@ -45,6 +45,24 @@ def epoch_permutation(seed: int, epoch: int, num_records: int) -> np.ndarray:
     return np.random.default_rng([int(seed), 0, int(epoch)]).permutation(num_records)
 
 
+def stream_record(seed: int, position: int, num_records: int,
+                  perms: dict[int, np.ndarray] | None = None) -> int:
+    """The record at ``position`` of the shuffled training stream: epoch by epoch through
+    :func:`epoch_permutation`, or ``stream_index`` for an unbounded source (``num_records = 0``).
+    ``perms`` keeps the last epochs' permutations between calls."""
+    if num_records == 0:
+        return stream_index(seed, position)
+    epoch, pos = divmod(position, num_records)
+    perm = None if perms is None else perms.get(epoch)
+    if perm is None:
+        perm = epoch_permutation(seed, epoch, num_records)
+        if perms is not None:
+            if len(perms) > 2:
+                perms.clear()
+            perms[epoch] = perm
+    return int(perm[pos])
+
+
 def record_rng(seed: int, position: int) -> np.random.Generator:
     """The augmentation generator of the record at ``position`` of the global stream."""
     return np.random.Generator(np.random.Philox(np.random.SeedSequence([int(seed), 1,
@@ -80,17 +98,9 @@ class _StreamSampler:
         return step * self.global_batch + self.process_index * self.local_batch + j
 
     def record_key(self, position: int) -> int:
-        if self.num_records == 0:  # unbounded source
-            return stream_index(self.seed, position)
-        epoch, pos = divmod(position, self.num_records)
-        if not self.shuffle:
-            return pos
-        perm = self._perms.get(epoch)
-        if perm is None:
-            if len(self._perms) > 2:
-                self._perms.clear()
-            perm = self._perms[epoch] = epoch_permutation(self.seed, epoch, self.num_records)
-        return int(perm[pos])
+        if self.num_records and not self.shuffle:
+            return position % self.num_records
+        return stream_record(self.seed, position, self.num_records, self._perms)
 
     def __getitem__(self, index: int) -> grain.RecordMetadata:
         if not 0 <= index < self._len:

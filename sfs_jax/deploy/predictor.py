@@ -105,13 +105,13 @@ class Predictor:
                  resize_to: Size | None = None, policy: Any = None,
                  info: Mapping[str, Any] | None = None, fold_batch_norm: bool = False) -> None:
         self._setup(model_forward(model), jax.device_put(variables), class_table,
-                    resize_to=resize_to, policy=policy, info=info)
+                    resize_to=resize_to, policy=policy, info=info,
+                    fold_batch_norm=fold_batch_norm)
         self.model = model
-        self.fold_batch_norm = bool(fold_batch_norm)
 
     def _setup(self, forward: Forward, params: Any, class_table: ClassTable, *,
                resize_to: Size | None, policy: Any, info: Mapping[str, Any] | None,
-               fixed_size: Size | None = None) -> None:
+               fixed_size: Size | None = None, fold_batch_norm: bool = False) -> None:
         self._forward = forward
         self._params = params
         self.class_table = class_table
@@ -120,7 +120,7 @@ class Predictor:
         self.policy = trav.resolve_policy(policy, class_table)
         self._lut = self.policy.lut(class_table)
         self.info = dict(info or {})
-        self.fold_batch_norm = False
+        self.fold_batch_norm = bool(fold_batch_norm)
         # key -> (compiled pipeline, the variables it takes: folded ones where folding is on)
         self._compiled: dict[tuple, tuple[Any, Any]] = {}
 
