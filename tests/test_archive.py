@@ -71,9 +71,16 @@ def test_archive_keeps_runs_whose_machine_is_gone_and_refuses_other_results(tmp_
     # the next machine starts a bare sweep folder and finishes seed 1 only
     second = make_sweep(tmp_path / "machine2", {"vanilla/seed=0": None,
                                                 "vanilla/seed=1": ev(0.55, 0.2)})
+    first_record = json.loads((tmp_path / "machine1" / "sweep.json").read_text())
+    first_record["runs"][0].update(started="2026-01-01T10:00:00", seconds=3600.0)
+    (tmp_path / "machine1" / "sweep.json").write_text(json.dumps(first_record))
+    archive.archive(tmp_path / "machine1", out)
     assert archive.archive(second, out) == ["vanilla/seed=1"]
-    states = {r["name"]: r["state"] for r in json.loads((out / "sweep.json").read_text())["runs"]}
-    assert states == {"vanilla/seed=0": "done", "vanilla/seed=1": "done"}
+    held = {r["name"]: r for r in json.loads((out / "sweep.json").read_text())["runs"]}
+    assert {name: r["state"] for name, r in held.items()} == {"vanilla/seed=0": "done",
+                                                               "vanilla/seed=1": "done"}
+    # seed 0's entry is still the one of the sweep that finished it
+    assert held["vanilla/seed=0"]["seconds"] == 3600.0
     # Another result under an archived name is refused whole: none of its files is written.
     third = make_sweep(tmp_path / "machine3", {"vanilla/seed=1": ev(0.55, 0.2)}, metrics="9.0")
     (third / "vanilla/seed=1/eval_test.json").write_text(json.dumps(ev(0.70, 0.2)))

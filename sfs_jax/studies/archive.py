@@ -91,11 +91,16 @@ def _copy_run(workdir: Path, dst_dir: Path) -> bool:
     return bool(pending)
 
 
-def _merged_record(old: dict[str, Any] | None, new: dict[str, Any], out: Path) -> dict[str, Any]:
-    """``sweep.json`` for the archive: the new record's runs, the old record's runs the new one
-    lacks, each entry's state read from what the archive holds (done, or not archived)."""
+def _merged_record(old: dict[str, Any] | None, new: dict[str, Any], out: Path,
+                   finished: Collection[str]) -> dict[str, Any]:
+    """``sweep.json`` for the archive: each run's entry from the sweep that finished it (the new
+    record for the runs in ``finished``, else the old record's, so that a run archived from
+    another machine keeps its start, end and seconds), each state read from what the archive
+    holds (done, or not archived)."""
     runs = {r["name"]: dict(r) for r in (old or {}).get("runs", [])}
-    runs.update({r["name"]: dict(r) for r in new.get("runs", [])})
+    for entry in new.get("runs", []):
+        if entry["name"] in finished or entry["name"] not in runs:
+            runs[entry["name"]] = dict(entry)
     for name, entry in runs.items():
         entry["state"] = "done" if run_state(out / name) == "done" else "not archived"
     return {**(old or {}), **{k: v for k, v in new.items() if k != "runs"},
@@ -112,16 +117,19 @@ def archive(sweep_dir: str | Path, out: str | Path, only: str = "",
     record = files.read_json(sweep_dir / "sweep.json")
     if record is None:
         raise FileNotFoundError(f"{sweep_dir / 'sweep.json'}: not a sweep folder")
-    changed = []
+    changed, finished = [], set()
     with claim.locked_file(out / "sweep.json"):
         for entry in record.get("runs", []):
             name = entry["name"]
             if only not in name or (names is not None and name not in names):
                 continue
-            if run_state(sweep_dir / name) == "done" and _copy_run(sweep_dir / name, out / name):
-                changed.append(name)
+            if run_state(sweep_dir / name) == "done":
+                finished.add(name)
+                if _copy_run(sweep_dir / name, out / name):
+                    changed.append(name)
         previous = files.read_json(out / "sweep.json")
-        files.write_json_atomic(out / "sweep.json", _merged_record(previous, record, out))
+        files.write_json_atomic(out / "sweep.json",
+                                _merged_record(previous, record, out, finished))
     return changed
 
 
