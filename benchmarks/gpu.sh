@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU benchmark (issue 13): on one NVIDIA GPU with JAX's CUDA build, in under 8 minutes,
+# GPU benchmark: on one NVIDIA GPU with JAX's CUDA build, in under 8 minutes,
 #   - the 640x1280 batch-1 forward of every network, with and without DCRM, float32 and bfloat16;
 #   - the training step of BiSeNet + DCRM at batch 12, crop 640x640, float32 and bfloat16;
 # one JSON line per entry, the whole result as one JSON object on the last line.

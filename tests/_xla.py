@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 
 #: Compile-time over run-time: the suite's programs are small and many, and at LLVM -O0 XLA:CPU
-#: compiles them 20-45 % faster (docs/BENCHMARKS.md, session 6); the values do not change (no
+#: compiles them 20-45 % faster (docs/BENCHMARKS.md, "The test suite"); the values do not change (no
 #: fast-math either way), and the parity tests against PyTorch hold at the same tolerances.
 SUITE_FLAGS = "--xla_backend_optimization_level=0"
 

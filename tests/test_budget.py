@@ -1,4 +1,4 @@
-"""The budget rule of issue 17 (val mIoU gains < 0.5 points over the last quarter) and its CLI."""
+"""The budget rule (val mIoU gains < 0.5 points over the last quarter) and its CLI."""
 
 import json
 

@@ -1,4 +1,4 @@
-"""The DCRM study's tools (issue 17): the unbounded synthetic stream, the static-convolution row,
+"""The DCRM study's tools: the unbounded synthetic stream, the static-convolution row,
 seed pairing across Table 2's rows, the paired t-interval, the probe, and the two measurements."""
 
 import math
