@@ -33,12 +33,13 @@ def bench_plain(data_config: Any, steps: int, seed: int = 0, source=None) -> dic
     cfg = AugmentConfig.from_data_config(data_config)
     b = int(data_config.batch_size)
     n = 0 if getattr(source, "unbounded", False) else len(source)  # 0: no epochs
+    perms: dict = {}  # each epoch's permutation once, as the loader's sampler keeps them
     start = time.perf_counter()
     for step in range(steps):
         items = []
         for j in range(b):
             g = step * b + j
-            key = stream_record(seed, g, n)
+            key = stream_record(seed, g, n, perms)
             items.append(augment(source[key], record_rng(seed, g), cfg))
         np.stack([it["image"] for it in items])
         np.stack([it["label"] for it in items]).astype(np.int32)
