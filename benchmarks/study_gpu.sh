@@ -64,7 +64,8 @@ ARCHIVES="$WORK/archives"
 mkdir -p "$OUT_DIR" "$WORK/logs" "$ARCHIVES"
 
 python3 - <<'PY'
-import importlib, sys
+import importlib.util
+import sys
 missing = [m for m in ("jax", "flax", "optax", "orbax.checkpoint", "grain", "ml_collections",
                        "tensorboardX", "cv2", "yaml") if importlib.util.find_spec(m) is None]
 if missing:
