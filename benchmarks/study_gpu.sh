@@ -66,8 +66,13 @@ mkdir -p "$OUT_DIR" "$WORK/logs" "$ARCHIVES"
 python3 - <<'PY'
 import importlib.util
 import sys
+def absent(name):
+    try:
+        return importlib.util.find_spec(name) is None
+    except ModuleNotFoundError:  # its parent package is missing
+        return True
 missing = [m for m in ("jax", "flax", "optax", "orbax.checkpoint", "grain", "ml_collections",
-                       "tensorboardX", "cv2", "yaml") if importlib.util.find_spec(m) is None]
+                       "tensorboardX", "cv2", "yaml") if absent(m)]
 if missing:
     sys.exit(f"study_gpu.sh: missing {', '.join(missing)}: run SFS_STUDY_FETCH_WHEELS=1 bash "
              "benchmarks/study_gpu.sh here and carry .whl")
