@@ -29,7 +29,9 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT="$PWD"
 
-WHEELS=(grain==0.2.19 array-record==0.8.3 portpicker==1.6.0 ml-collections==1.1.0 tensorboardX==2.6.5)
+# The versions this project is tested with (the image has its own jax with CUDA, kept as it is).
+WHEELS=(grain==0.2.19 array-record==0.10.0 portpicker==1.6.0 ml-collections==1.1.0 tensorboardX==2.6.5
+        flax==0.12.8 optax==0.2.9 orbax-checkpoint==0.12.13)
 if [[ "${SFS_STUDY_FETCH_WHEELS:-0}" == 1 ]]; then
   # The GPU image (Python 3.12) lacks these; `.whl/` travels with the call (name it in carry).
   grep -qx '/.whl/' .git/info/exclude 2>/dev/null || echo '/.whl/' >> .git/info/exclude
