@@ -20,8 +20,8 @@ def _sweep_module():
 
 
 def test_the_default_run_is_the_chosen_candidate():
-    module = _sweep_module()
-    sweep = spec.sweep_from_dict(module.get_sweep(), str(SWEEP))
+    module = _sweep_module()  # for CHOSEN; the sweep is read as the sweep command reads it
+    sweep = spec.load_sweep(SWEEP)
     runs = spec.expand(sweep)
     configs = spec.build_configs(sweep, runs)
     chosen = [r for r in runs if r.label == module.CHOSEN]
