@@ -21,6 +21,7 @@ from jax import lax
 from sfs_jax.deploy import artifact, onnx
 from sfs_jax.deploy import export as ex
 from sfs_jax.deploy.predictor import Predictor
+from sfs_jax.models import dcrm_tiled
 
 H, W = 45, 61
 
@@ -90,8 +91,9 @@ def test_max_pool_rewrite_is_exact(shape, window, strides, padding):
 def test_simplified_graph_folds_constants_and_has_no_window_max(sharpened):
     p, fn, images, reference = sharpened
     spec = artifact.input_spec(H, W, 1)
-    plain = jax.make_jaxpr(fn)(spec)
-    simple = jax.make_jaxpr(onnx.simplified(fn, spec))(spec)
+    with dcrm_tiled.untiled():  # as the exporter traces: DCRM's plain form, reduce-window pool
+        plain = jax.make_jaxpr(fn)(spec)
+        simple = jax.make_jaxpr(onnx.simplified(fn, spec))(spec)
 
     def prims(closed):
         return [e.primitive.name for e in closed.jaxpr.eqns]

@@ -1,5 +1,6 @@
-"""models.pool.max_pool: values equal Flax's max pool, gradients go to the first maximum of each
-window (PyTorch's rule), checked against a NumPy loop and against torch.nn.functional.max_pool2d."""
+"""models.pool.max_pool and max_pool_grid (DCRM's window = stride pool): values equal Flax's max
+pool, gradients go to the first maximum of each window (PyTorch's rule), checked against a NumPy
+loop and against torch.nn.functional.max_pool2d."""
 
 import flax.linen as nn
 import jax
@@ -7,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfs_jax.models.pool import max_pool
+from sfs_jax.models.pool import max_pool, max_pool_grid
 
 CASES = [((3, 3), (2, 2), ((1, 1), (1, 1))),  # ResNet's stem pool
          ((2, 2), (2, 2), ((0, 0), (0, 0))),
@@ -56,3 +57,21 @@ def test_gradient_equals_pytorch_max_pool2d():
     out = torch.nn.functional.max_pool2d(tx, 3, 2, 1)
     out.backward(torch.from_numpy(dy.transpose(0, 3, 1, 2).copy()))
     np.testing.assert_allclose(dx, tx.grad.numpy().transpose(0, 2, 3, 1), atol=1e-6)
+
+
+@pytest.mark.parametrize("pool,shape", [(4, (2, 8, 12, 3)), (5, (2, 7, 13, 2)), (20, (1, 9, 31, 2)),
+                                        (1, (1, 3, 4, 2))])
+def test_grid_pool_equals_flax_with_partial_windows_and_first_maximum_gradient(pool, shape):
+    """Window = stride = ``pool``, bottom/right windows overhanging the map (-inf padding): the
+    value is Flax's, the gradient the NumPy loop's first-maximum rule, ties included."""
+    rng = np.random.default_rng(2)
+    x = np.maximum(np.round(rng.standard_normal(shape), 0), 0).astype(np.float32)
+    h, w = shape[1:3]
+    padding = ((0, -(-h // pool) * pool - h), (0, -(-w // pool) * pool - w))
+    y = max_pool_grid(jnp.asarray(x), pool)
+    ref = nn.max_pool(jnp.asarray(x), (pool, pool), (pool, pool), padding=padding)
+    np.testing.assert_array_equal(y, ref)
+    dy = rng.standard_normal(y.shape).astype(np.float32)
+    dx = jax.grad(lambda x: jnp.vdot(max_pool_grid(x, pool), dy))(jnp.asarray(x))
+    np.testing.assert_allclose(dx, _numpy_grad(x, dy, (pool, pool), (pool, pool), padding),
+                               atol=1e-6)

@@ -8,11 +8,14 @@ mixes at most two pooled ones for bilinear, one for nearest), so
     T[y, x, i] = Σ_k h[y, x, k] · Q_k[y, x, i] + (B·P)[y, x, i],   Q_k = upsample(A_k · pooled)
 
 and ``A_k · pooled`` costs nothing on the pooled grid. The columns are interpolated there too;
-the rows that share their pooled neighbours (about ``pool`` of them) form a group, and each
-group is one batched matmul of the weighted hidden features against its neighbours' ``Q``.
-Per pixel that is 2·(K+1)·C multiply-adds for bilinear instead of K·C² + C², and no tensor with
-C² channels exists in the forward or the backward pass (the backward of the materialised form
-was what made DCRM's training step slow: benchmarks in ``docs/BENCHMARKS.md``).
+the rows that share their pooled neighbours (about ``pool`` of them) form a group, and for each
+of those neighbours the group is one batched matmul of its hidden features against that pooled
+row's ``Q``, scaled by the rows' interpolation weight (no weighted copy of the features is
+built). The bias term ``B·P`` is one C×C matrix for every pixel: it is applied on the pooled grid
+and resized. Per pixel that is 2·K·C multiply-adds for bilinear instead of K·C² + C², and no
+tensor with C² channels exists in the forward or the backward pass (the backward of the
+materialised form was what made DCRM's training step slow: benchmarks in
+``docs/BENCHMARKS.md``).
 
 The sums run in another order than the reference's: values and gradients agree within float32
 rounding (``tests/test_dcrm_factored.py``).
@@ -55,20 +58,23 @@ def factored_filter(h: jax.Array, kernel: jax.Array, bias: jax.Array, pooled: ja
     b, height, width, k = h.shape
     c = pooled.shape[-1]
     exact = np.float64 if h.dtype == jnp.float64 else np.float32  # the weights' own precision
-    # The bias is the filter of a hidden feature that is 1 everywhere: K+1 "features".
-    a = jnp.concatenate([kernel, bias[None]], axis=0).reshape(k + 1, c, c).astype(h.dtype)
-    q = jnp.einsum("kij,buvj->buvki", a, pooled.astype(h.dtype))
+    pooled = pooled.astype(h.dtype)
     rx = jnp.asarray(interpolation_matrix(width, pooled.shape[2], method, exact), h.dtype)
-    q = jnp.einsum("xv,buvki->bxuki", rx, q)  # columns interpolated: B × W × h × (K+1) × C
     ry = interpolation_matrix(height, pooled.shape[1], method, exact)
+    # The bias is one C×C matrix for every pixel: B·P = resize(B·pooled), all on the small grid.
+    bias_term = jnp.einsum("ij,buvj->buvi", bias.reshape(c, c).astype(h.dtype), pooled)
+    bias_term = jnp.einsum("yu,xv,buvi->byxi", jnp.asarray(ry, h.dtype), rx, bias_term)
+    a = kernel.reshape(k, c, c).astype(h.dtype)
+    q = jnp.einsum("kij,buvj->buvki", a, pooled)
+    q = jnp.einsum("xv,buvki->bxuki", rx, q)  # columns interpolated: B × W × h × K × C
     groups, taps = row_groups(ry)
     out = []
     for start, end, first in groups:
-        rows = jnp.concatenate([h[:, start:end], jnp.ones((b, end - start, width, 1), h.dtype)],
-                               axis=-1)
-        weights = jnp.asarray(ry[start:end, first:first + taps], h.dtype)  # rows × taps
-        weighted = jnp.einsum("rt,brxk->brxtk", weights, rows)
-        weighted = weighted.reshape(b, end - start, width, taps * (k + 1))
-        neighbours = q[:, :, first:first + taps].reshape(b, width, taps * (k + 1), c)
-        out.append(jnp.einsum("brxn,bxni->brxi", weighted, neighbours))
-    return jnp.concatenate(out, axis=1)
+        rows = h[:, start:end]
+        band = None
+        for t in range(taps):  # one product per pooled row the group reads, then its weight
+            weight = jnp.asarray(ry[start:end, first + t], h.dtype)[None, :, None, None]
+            part = jnp.einsum("brxk,bxki->brxi", rows, q[:, :, first + t]) * weight
+            band = part if band is None else band + part
+        out.append(band)
+    return jnp.concatenate(out, axis=1) + bias_term

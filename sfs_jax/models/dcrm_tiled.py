@@ -41,6 +41,7 @@ import numpy as np
 from jax import lax
 
 from sfs_jax.models.layers import Dtype, conv2d
+from sfs_jax.models.pool import max_pool_grid
 
 #: Bytes of the per-band filter tensor (B × tile × W × C²) aimed at when choosing ``tile``:
 #: large enough that the per-band loop's overhead is amortised, small enough for the caches.
@@ -112,8 +113,14 @@ def choose_tile(b: int, h: int, w: int, c: int, itemsize: int = 4,
 def pool_grid(z: jax.Array, pool: int) -> jax.Array:
     """PUDF's max-pool of NHWC ``z``, window = stride = ``pool``, onto a ``ceil(H/pool) ×
     ceil(W/pool)`` grid: bottom/right windows that overhang the image are padded with -inf
-    (flax's padding for a max), so they take the max of their real pixels only."""
+    (flax's padding for a max), so they take the max of their real pixels only.
+
+    With static shapes the windows are a reshape (:func:`~sfs_jax.models.pool.max_pool_grid`,
+    whose backward is a compare and a select); a symbolic shape or a converter's trace
+    (:func:`untiled`) gets the reduce-window form, which exporters know."""
     h, w = z.shape[1], z.shape[2]
+    if all(isinstance(d, int) for d in z.shape) and not _untiled[0]:
+        return max_pool_grid(z, pool)
     ph, pw = -(-h // pool), -(-w // pool)
     return nn.max_pool(z, window_shape=(pool, pool), strides=(pool, pool),
                        padding=((0, ph * pool - h), (0, pw * pool - w)))

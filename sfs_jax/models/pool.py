@@ -83,3 +83,52 @@ def max_pool(x: jax.Array, *, window_shape: Sequence[int], strides: Sequence[int
     padding = tuple((int(lo), int(hi)) for lo, hi in padding)
     with jax.named_scope("max_pool"):  # profiles group by scope
         return _max_pool(x, window, strides, padding)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _grid_max(x: jax.Array, pool: int) -> jax.Array:
+    return _grid_view(x, pool).max(axis=(2, 4))
+
+
+def _grid_view(x: jax.Array, pool: int) -> jax.Array:
+    """``x`` padded with -inf to whole windows, as B × gh × pool × gw × pool × C (no copy but
+    the padding: the windows are a reshape)."""
+    b, h, w, c = x.shape
+    gh, gw = -(-h // pool), -(-w // pool)
+    xp = _pad(x, ((0, gh * pool - h), (0, gw * pool - w)))
+    return xp.reshape(b, gh, pool, gw, pool, c)
+
+
+def _grid_fwd(x, pool):
+    y = _grid_max(x, pool)
+    return y, (x, y)
+
+
+def _grid_bwd(pool, residuals, dy):
+    x, y = residuals
+    b, h, w, c = x.shape
+    view = _grid_view(x, pool)
+    # Row-major position in the window; the first maximal one takes the gradient.
+    order = (jnp.arange(pool)[:, None, None] * pool + jnp.arange(pool)[None, :, None])
+    order = order.reshape(1, 1, pool, 1, pool, 1)
+    first = jnp.min(jnp.where(view == y[:, :, None, :, None], order, pool * pool),
+                    axis=(2, 4), keepdims=True)
+    dx = jnp.where(order == first, dy[:, :, None, :, None], jnp.zeros((), dy.dtype))
+    return (dx.reshape(b, view.shape[1] * pool, view.shape[3] * pool, c)[:, :h, :w],)
+
+
+_grid_max.defvjp(_grid_fwd, _grid_bwd)
+
+
+def max_pool_grid(x: jax.Array, pool: int) -> jax.Array:
+    """NHWC max pooling with window = stride = ``pool`` onto a ``ceil(H/pool) × ceil(W/pool)``
+    grid, the bottom/right windows padded with -inf (they take the max of their real pixels).
+
+    Equal to ``flax.linen.max_pool`` with that padding in value. The windows do not overlap, so
+    they are a reshape of the input: the forward is one reduction and the backward a compare and
+    a select over the input's own layout (no strided taps, no index tensors; at DCRM's 20×20
+    windows on 8×128×192×11 scores the reduce-window form's backward was 10× slower). The
+    gradient goes to each window's first maximum in row-major order, as PyTorch's.
+    """
+    with jax.named_scope("max_pool_grid"):
+        return _grid_max(x, int(pool))
