@@ -138,7 +138,8 @@ def test_vmapped_seeds_equal_separate_runs(tmp_path):
 @pytest.mark.slow
 def test_small_model_overfits_two_images(tmp_path):
     """Two fixed synthetic scenes, no augmentation: the training mIoU on them must become high.
-    (80 steps reach 0.94 pixel accuracy / 0.65–0.66 mIoU on seeds 0 and 1; 150 steps 0.94 / 0.68.)"""
+    (80 steps reach 0.94 pixel accuracy / 0.65–0.66 mIoU on seeds 0 and 1; 150 steps
+    0.94 / 0.68.)"""
     config = tiny_config(**{
         "data.synthetic_count": 2, "data.batch_size": 2, "train.steps": 80, "train.warmup": 10,
         "train.lr": 0.02, "train.log_every": 40, "train.eval_every": 80,
