@@ -68,3 +68,20 @@ def test_train_tiles_reject_a_bad_value():
 
     with pytest.raises(SystemExit):
         bench_dcrm.parse_args(["--train-tiles", "wide"])
+
+
+def test_train_parts_give_finite_gradients_of_every_input_and_the_cli_times_them(capsys):
+    parts = bench_dcrm.train_parts(2, 12, 16, 5, 4, 4)
+    assert len(parts) == 5 and all(k.startswith("train part: ") for k in parts)
+    for name, (fn, args) in parts.items():
+        grads = fn(*args)
+        assert len(grads) == len(args), name
+        for g, a in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(args),
+                        strict=True):
+            assert g.shape == a.shape and bool(np.all(np.isfinite(g))), name
+    assert bench_dcrm.main(["--height", "12", "--width", "16", "--hidden", "4", "--pool", "4",
+                            "--runs", "1", "--warmup", "0", "--batch", "2",
+                            "--train-parts"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert {k for k in out["ms"] if k.startswith("train part: ")} == set(parts)
+    assert all(v > 0 for v in out["ms"].values())

@@ -9,8 +9,12 @@ product with nearest upsampling; an outer product), so the conclusion in
 ``docs/BENCHMARKS.md`` can be re-checked on any machine. ``--train-tiles auto 0 2 …`` also
 times the module's training step (forward and backward, batch statistics) at each band height
 of :mod:`sfs_jax.models.dcrm_tiled` (``auto``: the size rule's choice, ``0``: untiled), in
-rotating rounds, since which one wins in training depends on the machine and the size. Prints a
-table, then one JSON object (milliseconds, medians of ``--runs``).
+rotating rounds, since which one wins in training depends on the machine and the size.
+``--train-parts`` times, in rotating rounds, the forward + backward of each part of the untiled
+module in training mode at ``--batch`` (the whole module; the generator's ConvBNReLU; its
+convolution alone; the filter on the pooled grid; PUDF's pool): where DCRM's training overhead
+goes (``docs/BENCHMARKS.md``, "DCRM's overhead"). Prints a table, then one JSON object
+(milliseconds, medians of ``--runs``).
 """
 
 from __future__ import annotations
@@ -114,6 +118,58 @@ def train_steps(batch: int, height: int, width: int, num_classes: int, hidden: i
     return out
 
 
+def train_parts(batch: int, height: int, width: int, num_classes: int, hidden: int, pool: int
+                ) -> dict[str, tuple[Callable[..., Any], tuple]]:
+    """Label → (jitted gradient of a linear loss of one part of the untiled module in training
+    mode, arguments): the parts' forward + backward, each on its own random input."""
+    from sfs_jax.models.layers import ConvBNReLU, conv2d
+    from sfs_jax.models.pool import max_pool_grid
+
+    c, k = num_classes, hidden
+    keys = jax.random.split(jax.random.key(2), 8)
+    z = jax.random.normal(keys[0], (batch, height, width, c))
+    dz = jax.random.normal(keys[1], z.shape)
+    dh = jax.random.normal(keys[2], (batch, height, width, k))
+    module = dcrm.DCRM(c, hidden=(hidden,), pool=pool, tile=0)
+    variables = jax.tree_util.tree_map(lambda x: x + 0.01, module.init(keys[3], z))
+
+    def whole(params, z):
+        out, _ = module.apply({"params": params, "batch_stats": variables["batch_stats"]}, z,
+                              train=True, mutable=["batch_stats"])
+        return jnp.vdot(out, dz)
+
+    gen = ConvBNReLU(k, 3)
+    gen_vars = gen.init(keys[4], z, True)
+
+    def generator(params, z):
+        out, _ = gen.apply({"params": params, "batch_stats": gen_vars["batch_stats"]}, z, True,
+                           mutable=["batch_stats"])
+        return jnp.vdot(out, dh)
+
+    kernel = jax.random.normal(keys[5], (3, 3, c, k)) * 0.1
+
+    def conv(kernel, z):
+        return jnp.vdot(conv2d(z, kernel, (1, 1), ((1, 1), (1, 1))), dh)
+
+    h = jax.nn.relu(dh)
+    pooled = max_pool_grid(z, pool)
+    head = (jax.random.normal(keys[6], (k, c * c)) * 0.1,
+            jax.random.normal(keys[7], (c * c,)) * 0.1)
+
+    def filter_(h, kernel, bias, pooled):
+        return jnp.vdot(dcrm_factored.factored_filter(h, kernel, bias, pooled, "bilinear"), dz)
+
+    def pool_(z):
+        return jnp.vdot(max_pool_grid(z, pool), pooled)
+
+    grad = lambda f, n: jax.jit(jax.grad(f, argnums=tuple(range(n))))  # noqa: E731
+    return {"train part: whole module": (grad(whole, 2), (variables["params"], z)),
+            "train part: generator ConvBNReLU": (grad(generator, 2), (gen_vars["params"], z)),
+            "train part: generator conv alone": (grad(conv, 2), (kernel, z)),
+            "train part: filter on the pooled grid": (grad(filter_, 4), (h, *head, pooled)),
+            "train part: PUDF max-pool": (grad(pool_, 1), (z,))}
+
+
 def _tile(text: str) -> int | None:
     if text == "auto":
         return None
@@ -135,6 +191,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=1, help="images per call of the training step")
     p.add_argument("--train-tiles", nargs="*", type=_tile, default=[],
                    help="time the training step at these tiles ('auto', 0 = untiled, rows)")
+    p.add_argument("--train-parts", action="store_true",
+                   help="time each part's forward + backward in training mode at --batch")
     args = p.parse_args(list(argv))
     if min(args.height, args.width, args.num_classes, args.hidden, args.pool, args.runs,
            args.batch) < 1:
@@ -158,6 +216,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                             args.pool, args.train_tiles)
         result["train_batch"] = args.batch
         for name, seconds in time_interleaved(steps, args.runs, args.warmup).items():
+            ms = 1e3 * statistics.median(seconds)
+            result["ms"][name] = ms
+            print(f"{name:45s} {ms:9.1f} ms (batch {args.batch})", flush=True)
+    if args.train_parts:
+        parts_ = train_parts(args.batch, args.height, args.width, args.num_classes, args.hidden,
+                             args.pool)
+        result["train_batch"] = args.batch
+        for name, seconds in time_interleaved(parts_, args.runs, args.warmup).items():
             ms = 1e3 * statistics.median(seconds)
             result["ms"][name] = ms
             print(f"{name:45s} {ms:9.1f} ms (batch {args.batch})", flush=True)
