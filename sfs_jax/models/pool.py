@@ -128,7 +128,8 @@ def max_pool_grid(x: jax.Array, pool: int) -> jax.Array:
     they are a reshape of the input: the forward is one reduction and the backward a compare and
     a select over the input's own layout (no strided taps, no index tensors; at DCRM's 20×20
     windows on 8×128×192×11 scores the reduce-window form's backward was 10× slower). The
-    gradient goes to each window's first maximum in row-major order, as PyTorch's.
+    gradient goes to each window's first maximum in row-major order, as PyTorch's. A custom VJP:
+    reverse mode only (``jax.jvp`` / ``jacfwd`` through it raise), like :func:`max_pool`.
     """
     with jax.named_scope("max_pool_grid"):
         return _grid_max(x, int(pool))
