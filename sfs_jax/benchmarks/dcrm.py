@@ -211,19 +211,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         ms = 1e3 * time_fn(fn, *fn_args, warmup=args.warmup, runs=args.runs)["median"]
         result["ms"][name] = ms
         print(f"{name:45s} {ms:9.1f} ms", flush=True)
+    sizes = (args.batch, args.height, args.width, args.num_classes, args.hidden, args.pool)
+    training = {}
     if args.train_tiles:
-        steps = train_steps(args.batch, args.height, args.width, args.num_classes, args.hidden,
-                            args.pool, args.train_tiles)
-        result["train_batch"] = args.batch
-        for name, seconds in time_interleaved(steps, args.runs, args.warmup).items():
-            ms = 1e3 * statistics.median(seconds)
-            result["ms"][name] = ms
-            print(f"{name:45s} {ms:9.1f} ms (batch {args.batch})", flush=True)
+        training.update(train_steps(*sizes, args.train_tiles))
     if args.train_parts:
-        parts_ = train_parts(args.batch, args.height, args.width, args.num_classes, args.hidden,
-                             args.pool)
+        training.update(train_parts(*sizes))
+    if training:  # one set of rotating rounds over every training candidate asked for
         result["train_batch"] = args.batch
-        for name, seconds in time_interleaved(parts_, args.runs, args.warmup).items():
+        for name, seconds in time_interleaved(training, args.runs, args.warmup).items():
             ms = 1e3 * statistics.median(seconds)
             result["ms"][name] = ms
             print(f"{name:45s} {ms:9.1f} ms (batch {args.batch})", flush=True)

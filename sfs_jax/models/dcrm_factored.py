@@ -55,7 +55,7 @@ def factored_filter(h: jax.Array, kernel: jax.Array, bias: jax.Array, pooled: ja
     ``method``: the resize method (``jax.image.resize``'s weights, half-pixel centres).
     Shapes must be static (the grouping is fixed at trace time).
     """
-    b, height, width, k = h.shape
+    _, height, width, k = h.shape
     c = pooled.shape[-1]
     exact = np.float64 if h.dtype == jnp.float64 else np.float32  # the weights' own precision
     pooled = pooled.astype(h.dtype)
