@@ -85,3 +85,30 @@ def test_train_parts_give_finite_gradients_of_every_input_and_the_cli_times_them
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert {k for k in out["ms"] if k.startswith("train part: ")} == set(parts)
     assert all(v > 0 for v in out["ms"].values())
+
+
+def test_op_labels_name_the_einsum_or_the_convolution():
+    from sfs_jax.benchmarks.step_profile import parse_hlo
+    z = jax.numpy.zeros((1, 40, 48, 5))
+    module = dcrm.DCRM(5, hidden=(4,), pool=4, tile=8)
+    variables = module.init(jax.random.key(0), z)
+    hlo = parse_hlo(jax.jit(module.apply).lower(variables, z).compile().as_text())
+    labels = {bench_dcrm.op_label(info) for info in hlo.values()}
+    assert any(label.startswith("conv3x3s1_5-4_at") for label in labels)
+    assert any("->" in label and label.endswith("dot_general") for label in labels)
+    assert not any("DCRM/" in label or "checkpoint/" in label for label in labels)
+
+
+def test_profile_lists_the_module_operations():
+    import subprocess
+    import sys
+
+    import pytest
+    pytest.importorskip("xprof")
+    proc = subprocess.run([sys.executable, "-m", "sfs_jax.benchmarks.dcrm", "--height", "40",
+                           "--width", "48", "--num-classes", "5", "--hidden", "4", "--pool", "4",
+                           "--runs", "1", "--profile"],
+                          capture_output=True, text=True, check=True, timeout=300)
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["wall_ms"] > 0 and out["ops"]
+    assert any(op["op"].startswith("conv3x3s1_5-4") or "->" in op["op"] for op in out["ops"])

@@ -13,24 +13,34 @@ rotating rounds, since which one wins in training depends on the machine and the
 ``--train-parts`` times, in rotating rounds, the forward + backward of each part of the untiled
 module in training mode at ``--batch`` (the whole module; the generator's ConvBNReLU; its
 convolution alone; the filter on the pooled grid; PUDF's pool): where DCRM's training overhead
-goes (``docs/BENCHMARKS.md``, "DCRM's overhead"). Prints a table, then one JSON object
+goes (``docs/BENCHMARKS.md``, "DCRM's overhead"). ``--profile`` instead traces the whole module
+in eval, as evaluation runs it, and lists its XLA operations by time (needs ``xprof``): which of
+them run at matmul speed and which are memory-bound. Prints a table, then one JSON object
 (milliseconds, medians of ``--runs``).
 """
 
 from __future__ import annotations
 
-import argparse
-import json
-import statistics
+import os
 import sys
-from collections.abc import Callable, Sequence
-from typing import Any
 
-import jax
-import jax.numpy as jnp
+if "--profile" in sys.argv:  # XLA names its thunks in the trace only if told before it starts
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_cpu_enable_xprof_traceme=true").strip()
 
-from sfs_jax.models import dcrm, dcrm_factored, dcrm_tiled
-from sfs_jax.timing import time_fn, time_interleaved
+import argparse  # noqa: E402
+import collections  # noqa: E402
+import json  # noqa: E402
+import statistics  # noqa: E402
+from collections.abc import Callable, Sequence  # noqa: E402
+from typing import Any  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from sfs_jax.benchmarks.step_profile import parse_hlo, trace_thunks  # noqa: E402
+from sfs_jax.models import dcrm, dcrm_factored, dcrm_tiled  # noqa: E402
+from sfs_jax.timing import time_fn, time_interleaved  # noqa: E402
 
 
 def _conv3x3(z: jax.Array, kernel: jax.Array) -> jax.Array:
@@ -84,6 +94,46 @@ def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
             lambda h, q, a, bias: dcrm_factored.factored_filter(h, a, bias, q, "nearest"),
             (h, pooled, kernel, jnp.zeros((c * c,))))
     return {name: (jax.jit(fn), args) for name, (fn, args) in out.items()}
+
+
+def op_label(info: dict[str, Any]) -> str:
+    """A short name for one HLO instruction: the most telling of its operations' scopes (an
+    einsum's subscripts, a convolution's name scope), without the module's
+    ``jit(…)/DCRM/while/body/…/checkpoint/`` prefix; the opcode and shape where XLA kept none."""
+    names = info["op_names"]
+    if not names:
+        return f"{info['opcode']} {info['shape']}"
+    named = [n for n in names if "->" in n or "conv" in n or "pool" in n] or names
+    parts = [q for q in named[0].split("/") if q and not q.startswith("jit(")
+             and q not in ("DCRM", "while", "body", "closed_call", "checkpoint")]
+    return "/".join(parts[-2:]) or info["opcode"]
+
+
+def profile_eval(height: int, width: int, num_classes: int, hidden: int, pool: int,
+                 calls: int, top: int = 12) -> dict[str, Any]:
+    """The eval module's XLA operations at batch 1, thread time per call summed over the
+    ``calls`` traced calls: ``{"wall_ms", "ops": [{"instruction", "op", "ms", "count"}, …]}``,
+    the ``top`` largest first, the rest as one ``(other)`` row."""
+    c = num_classes
+    z = jax.random.normal(jax.random.key(0), (1, height, width, c))
+    module = dcrm.DCRM(c, hidden=(hidden,), pool=pool)
+    variables = jax.tree_util.tree_map(lambda x: x + 0.01, module.init(jax.random.key(1), z))
+    compiled = jax.jit(lambda v, z: module.apply(v, z)).lower(variables, z).compile()
+    hlo = parse_hlo(compiled.as_text())
+    events, wall = trace_thunks(lambda: compiled(variables, z), calls)
+    ms: dict[str, float] = collections.defaultdict(float)
+    count: dict[str, int] = collections.defaultdict(int)
+    for name, us in events:
+        if name in hlo and hlo[name]["opcode"] not in ("while", "call", "conditional"):
+            ms[name] += us / 1e3 / calls
+            count[name] += 1
+    order = sorted(ms, key=ms.get, reverse=True)
+    ops = [{"instruction": n, "op": op_label(hlo[n]), "ms": ms[n], "count": count[n] // calls}
+           for n in order[:top]]
+    if order[top:]:
+        ops.append({"instruction": "(other)", "op": f"{len(order) - top} more",
+                    "ms": sum(ms[n] for n in order[top:]), "count": 0})
+    return {"wall_ms": 1e3 * wall, "ops": ops}
 
 
 def tile_label(tile: int | None, shape: Sequence[int], train: bool = True) -> str:
@@ -191,6 +241,9 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--batch", type=int, default=1, help="images per call of the training step")
     p.add_argument("--train-tiles", nargs="*", type=_tile, default=[],
                    help="time the training step at these tiles ('auto', 0 = untiled, rows)")
+    p.add_argument("--profile", action="store_true",
+                   help="trace the whole module in eval and list its operations by time "
+                        "(needs xprof), instead of timing the parts")
     p.add_argument("--train-parts", action="store_true",
                    help="time each part's forward + backward in training mode at --batch")
     args = p.parse_args(list(argv))
@@ -206,6 +259,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                               "num_classes": args.num_classes, "hidden": args.hidden,
                               "pool": args.pool, "runs": args.runs,
                               "device": jax.devices()[0].platform, "ms": {}}
+    if args.profile:
+        result.update(profile_eval(args.height, args.width, args.num_classes, args.hidden,
+                                   args.pool, args.runs))
+        print(f"whole DCRM module (eval), traced: {result['wall_ms']:.1f} ms a call; "
+              "thread time of its operations (XLA runs some side by side):")
+        for op in result["ops"]:
+            calls = f"×{op['count']}" if op["count"] else ""
+            print(f"  {op['ms']:8.1f} ms {calls:>5s}  {op['instruction']:28s} {op['op']}")
+        print(json.dumps(result))
+        return 0
     for name, (fn, fn_args) in parts(args.height, args.width, args.num_classes, args.hidden,
                                      args.pool).items():
         ms = 1e3 * time_fn(fn, *fn_args, warmup=args.warmup, runs=args.runs)["median"]

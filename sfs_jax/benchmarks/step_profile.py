@@ -173,10 +173,6 @@ def _tally(items: Any, steps: int, extra: dict[str, Any]) -> dict[str, Any]:
 def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
     import jax
     import jax.numpy as jnp
-    try:
-        from xprof.convert import raw_to_tool_data
-    except ImportError:
-        sys.exit("step_profile: reading JAX's trace needs xprof (pip install xprof)")
 
     from sfs_jax.benchmarks import torch_compare as tc
 
@@ -187,24 +183,42 @@ def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
     compiled = tc.compile_train_step(model, state, batch, method)
     hlo = parse_hlo(compiled.as_text())
     kernels = conv_kernels(hlo)
-    for _ in range(2):
-        state, _ = compiled(state, batch, key)
-        jax.block_until_ready(state)
+    holder = [state]
+
+    def step() -> Any:
+        holder[0], _ = compiled(holder[0], batch, key)
+        return holder[0]
+
+    events, wall = trace_thunks(step, steps)
+    thunks = ((us, *classify_jax(hlo[name], kernels)) for name, us in events if name in hlo)
+    return _tally(thunks, steps, {"framework": "jax", "conv_method": method,
+                                  "step_wall_ms": 1e3 * wall})
+
+
+def trace_thunks(call: Any, calls: int, warmup: int = 2) -> tuple[list[tuple[str, float]], float]:
+    """``call()`` (returning arrays) ``warmup`` times, then ``calls`` times under
+    ``jax.profiler``: every trace event as ``(name, µs)`` (XLA's thunks are named after their HLO
+    instructions when ``--xla_cpu_enable_xprof_traceme`` was set before XLA started) and the
+    wall seconds per call while traced."""
+    import jax
+    try:
+        from xprof.convert import raw_to_tool_data
+    except ImportError:
+        sys.exit("reading JAX's trace needs xprof (pip install 'sfs_jax[profile]')")
+    for _ in range(warmup):
+        jax.block_until_ready(call())
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         with jax.profiler.trace(tmp):
-            for _ in range(steps):
-                state, _ = compiled(state, batch, key)
-                jax.block_until_ready(state)
-        wall = (time.perf_counter() - start) / steps
+            for _ in range(calls):
+                jax.block_until_ready(call())
+        wall = (time.perf_counter() - start) / calls
         path = glob.glob(f"{tmp}/**/*.xplane.pb", recursive=True)[0]
         data, _ = raw_to_tool_data.xspace_to_tool_data([path], "trace_viewer@", {})
     events = json.loads(data)
     events = events["traceEvents"] if isinstance(events, dict) else events
-    thunks = ((float(e.get("dur", 0.0)), *classify_jax(hlo[e["name"]], kernels))
-              for e in events if e.get("ph") == "X" and e.get("name", "") in hlo)
-    return _tally(thunks, steps, {"framework": "jax", "conv_method": method,
-                                  "step_wall_ms": 1e3 * wall})
+    return [(e["name"], float(e.get("dur", 0.0))) for e in events
+            if e.get("ph") == "X" and "name" in e], wall
 
 
 _TORCH_GROUPS = (
