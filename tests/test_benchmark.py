@@ -120,13 +120,3 @@ def test_dtype_train_benchmark_times_both_dtypes_on_one_batch(capsys):
     assert out["bfloat16_to_float32"] == pytest.approx(out["bfloat16_ms_per_step"]
                                                        / out["float32_ms_per_step"])
     assert out["float32_ms_per_step"] > 0 and out["latency_ms"] == out["bfloat16_ms_per_step"]
-
-
-def test_bn_train_benchmark_times_both_backward_forms(capsys):
-    assert benchmark.main(["--what", "bn-train", "--runs", "1", "--warmup", "1",
-                           *TINY_TRAIN]) == 0
-    out = last_json(capsys)
-    assert (out["what"], out["batch"], out["width"]) == ("bn-train", 2, 16)
-    for net in ("vanilla", "dcrm"):
-        assert out[f"{net}_closed_to_autodiff"] == pytest.approx(
-            out[f"{net}_closed_ms_per_step"] / out[f"{net}_autodiff_ms_per_step"])

@@ -29,9 +29,7 @@ sequential runs do), timed in rotating rounds; the ratios are the throughput gai
 ``--what dcrm-train`` times one training step of the config's network with DCRM against the
 same network without it (same batch, rotating rounds; ``dcrm_tiled`` says whether the size rule
 ran DCRM in bands): what DCRM costs a training run at this size. ``--what dtype-train`` times
-the config's training step with float32 and with bfloat16 compute in the same way; ``--what
-bn-train`` the step with and without DCRM, its BatchNorms' backward in closed form and by
-autodiff (:mod:`sfs_jax.models.batchnorm`).
+the config's training step with float32 and with bfloat16 compute in the same way.
 
 It prints a table, then ONE JSON object as the last line (``model``, ``height``, ``width``,
 ``batch``, ``latency_ms``, ``fps`` and the rest; ``vanilla`` and ``dcrm_overhead`` with
@@ -91,8 +89,7 @@ def parse_args(argv: Sequence[str]) -> tuple[argparse.Namespace, ml_collections.
                    help="size of the float32 matmul timed as the machine's ceiling (0: skip)")
     p.add_argument("--num-classes", type=int, help="default: the config's class table")
     p.add_argument("--what", default="model",
-                   choices=("model", "loader", "seeds", "dcrm-train", "dtype-train",
-                            "bn-train"))
+                   choices=("model", "loader", "seeds", "dcrm-train", "dtype-train"))
     p.add_argument("--seeds", type=int, default=5, help="seeds trained at once (--what seeds)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(rest)
@@ -272,13 +269,6 @@ def format_table(result: dict[str, Any]) -> str:
                 f"{result['batch']}, {result['height']}×{result['width']}: float32 "
                 f"{result['float32_ms_per_step']:.0f} ms, bfloat16 "
                 f"{result['bfloat16_ms_per_step']:.0f} ms ({result['bfloat16_to_float32']:.2f}×)")
-    if result.get("what") == "bn-train":
-        head = (f"{result['model']} training step, batch {result['batch']}, "
-                f"{result['height']}×{result['width']}, BatchNorm backward closed form / autodiff:")
-        return "\n".join([head] + [
-            f"  {net:7s} {result[f'{net}_closed_ms_per_step']:6.0f} / "
-            f"{result[f'{net}_autodiff_ms_per_step']:6.0f} ms "
-            f"({result[f'{net}_closed_to_autodiff']:.2f}×)" for net in ("vanilla", "dcrm")])
     rows = [("DCRM" if result["dcrm"]["enabled"] else "vanilla", result)]
     if "vanilla" in result:
         rows.append(("vanilla", result["vanilla"]))
@@ -314,8 +304,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             result = training.benchmark_dcrm_train(config, args)
         elif args.what == "dtype-train":
             result = training.benchmark_dtype_train(config, args)
-        elif args.what == "bn-train":
-            result = training.benchmark_bn_train(config, args)
         else:
             from sfs_jax import classes
 

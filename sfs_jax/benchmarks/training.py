@@ -7,11 +7,9 @@ dtype-train``); all are reached through
 from __future__ import annotations
 
 import argparse
-import contextlib
 import functools
 import statistics
 import time
-from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -122,14 +120,10 @@ def benchmark_seeds(config: ml_collections.ConfigDict, args: argparse.Namespace
 
 
 def time_train_variants(config: ml_collections.ConfigDict,
-                        variants: dict[str, dict[str, Any]], args: argparse.Namespace,
-                        tracing: dict[str, Callable[[], contextlib.AbstractContextManager]]
-                        | None = None
+                        variants: dict[str, dict[str, Any]], args: argparse.Namespace
                         ) -> dict[str, float]:
     """Median seconds of one training step of each variant (``{name: config overrides}``) on the
-    same batch, in rotating rounds, so that the machine's load drifts evenly over them all.
-    ``tracing[name]``, where given, is a context every call of that variant runs in (its first,
-    which traces the step, included): a trace-time switch such as ``batchnorm.autodiff``."""
+    same batch, in rotating rounds, so that the machine's load drifts evenly over them all."""
     from sfs_jax import data as data_lib
     from sfs_jax import run as run_lib
     from sfs_jax.timing import time_interleaved
@@ -142,8 +136,7 @@ def time_train_variants(config: ml_collections.ConfigDict,
         states[name] = run.state
 
         def step(name=name, engine=run.engine, placed=placed, key=key) -> Any:
-            with (tracing or {}).get(name, contextlib.nullcontext)():
-                states[name], metrics = engine.train_step(states[name], placed, key)
+            states[name], metrics = engine.train_step(states[name], placed, key)
             return metrics
 
         candidates[name] = (step, ())
@@ -172,32 +165,6 @@ def benchmark_dcrm_train(config: ml_collections.ConfigDict, args: argparse.Names
             "vanilla_ms_per_step": 1e3 * seconds["vanilla"],
             "dcrm_to_vanilla": seconds["dcrm"] / seconds["vanilla"],
             "latency_ms": 1e3 * seconds["dcrm"], "fps": bs / seconds["dcrm"], "runs": args.runs}
-
-
-def benchmark_bn_train(config: ml_collections.ConfigDict, args: argparse.Namespace
-                       ) -> dict[str, Any]:
-    """One training step of the config's network, with and without DCRM, its BatchNorms with the
-    closed-form backward (:mod:`sfs_jax.models.batchnorm`) and differentiated by autodiff
-    (flax's code), same batch, rotating rounds: what the closed form saves at this size."""
-    from sfs_jax.models import batchnorm
-
-    variants, tracing = {}, {}
-    for dcrm in (False, True):
-        for form in ("closed", "autodiff"):
-            name = f"{'dcrm' if dcrm else 'vanilla'}_{form}"
-            variants[name] = {"model.dcrm.enabled": dcrm}
-            if form == "autodiff":
-                tracing[name] = batchnorm.autodiff
-    seconds = time_train_variants(config, variants, args, tracing)
-    bs = int(config.data.batch_size)
-    result = {"what": "bn-train", "model": config.model.name, "batch": bs,
-              "height": int(config.data.crop[0]), "width": int(config.data.crop[1]),
-              **{f"{name}_ms_per_step": 1e3 * t for name, t in seconds.items()}}
-    for net in ("vanilla", "dcrm"):
-        result[f"{net}_closed_to_autodiff"] = seconds[f"{net}_closed"] / seconds[f"{net}_autodiff"]
-    result.update(latency_ms=1e3 * seconds["vanilla_closed"],
-                  fps=bs / seconds["vanilla_closed"], runs=args.runs)
-    return result
 
 
 def benchmark_dtype_train(config: ml_collections.ConfigDict, args: argparse.Namespace
