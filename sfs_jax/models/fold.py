@@ -121,22 +121,12 @@ def find_pairs(model: nn.Module, variables: Any, *args: Any, **kwargs: Any
     convs: list[tuple[Path, Any, Conv]] = []
     bns: list[tuple[int, Path, nn.BatchNorm]] = []
     calls: dict[Path, int] = {}
-    active: set[Path] = set()
 
     def discover(next_fun: Callable, a: tuple, kw: dict, context: Any) -> Any:
         module = context.module
         if not _is_call(context) or not isinstance(module, (Conv, nn.BatchNorm)):
             return next_fun(*a, **kw)
         path = tuple(module.path)
-        if path in active:  # a subclass's call delegating to its parent's: one call
-            return next_fun(*a, **kw)
-        active.add(path)
-        try:
-            return mark(next_fun, a, kw, module, path)
-        finally:
-            active.discard(path)
-
-    def mark(next_fun: Callable, a: tuple, kw: dict, module: Any, path: Path) -> Any:
         calls[path] = calls.get(path, 0) + 1
         if isinstance(module, Conv):
             y = next_fun(*a, **kw)

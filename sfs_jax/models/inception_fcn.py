@@ -22,7 +22,6 @@ import jax
 import jax.numpy as jnp
 
 from sfs_jax.models import register
-from sfs_jax.models.batchnorm import BatchNorm
 from sfs_jax.models.layers import Conv, Dtype, conv, resize, same_padding
 
 
@@ -42,9 +41,9 @@ class BasicConv(nn.Module):
                  padding=same_padding(x.shape[1:3], kernel, strides), use_bias=False,
                  dtype=self.dtype, param_dtype=jnp.float32,
                  kernel_init=nn.initializers.truncated_normal(0.1), name="conv")(x)
-        x = BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-3,
-                      axis_name=self.axis_name if train else None, dtype=self.dtype,
-                      param_dtype=jnp.float32, name="bn")(x)
+        x = nn.BatchNorm(use_running_average=not train, momentum=0.9, epsilon=1e-3,
+                         axis_name=self.axis_name if train else None, dtype=self.dtype,
+                         param_dtype=jnp.float32, name="bn")(x)
         return nn.relu(x)
 
 

@@ -14,7 +14,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from sfs_jax.models.batchnorm import BatchNorm
 from sfs_jax.models.conv import CONV_METHODS, choose_conv, conv2d, conv_method
 
 __all__ = ["CONV_METHODS", "DTYPES", "IMAGENET_MEAN", "IMAGENET_STD", "Conv", "ConvBNReLU", "Dtype",
@@ -71,12 +70,11 @@ def batch_norm(
     name: str | None = None,
     scale_init: Any = nn.initializers.ones,
 ) -> nn.BatchNorm:
-    """BatchNorm with PyTorch's defaults (momentum 0.1 ⇒ flax momentum 0.9, eps 1e-5), its
-    training backward in closed form (:class:`~sfs_jax.models.batchnorm.BatchNorm`).
+    """BatchNorm with PyTorch's defaults (momentum 0.1 ⇒ flax momentum 0.9, eps 1e-5).
 
     ``axis_name`` synchronises batch statistics across devices under ``shard_map`` / ``pmap``.
     """
-    return BatchNorm(
+    return nn.BatchNorm(
         use_running_average=not train,
         momentum=0.9,
         epsilon=1e-5,
