@@ -99,6 +99,22 @@ def test_op_labels_name_the_einsum_or_the_convolution():
     assert not any("DCRM/" in label or "checkpoint/" in label for label in labels)
 
 
+def test_aggregate_ops_means_per_call_and_leaves_loops_out():
+    hlo = {name: {"name": name, "opcode": op, "shape": "f32[4]", "op_names": names, "calls": []}
+           for name, op, names in [
+               ("fusion.1", "fusion", ["jit(f)/DCRM/while/body/checkpoint/brsk,kn->brsn/dot"]),
+               ("conv.2", "convolution", ["jit(f)/DCRM/conv3x3s1_5-4_at12x16/conv_general"]),
+               ("dot.3", "dot", []), ("while.4", "while", ["jit(f)/DCRM/while"])]}
+    events = [("fusion.1", 3000.0), ("fusion.1", 3000.0), ("conv.2", 1000.0),
+              ("while.4", 9000.0), ("dot.3", 500.0), ("not-an-instruction", 7.0)] * 2
+    ops = bench_dcrm.aggregate_ops(hlo, events, calls=2, top=2)
+    assert [(o["instruction"], o["op"], o["ms"], o["count"]) for o in ops] == [
+        ("fusion.1", "brsk,kn->brsn/dot", 6.0, 2),
+        ("conv.2", "conv3x3s1_5-4_at12x16/conv_general", 1.0, 1),
+        ("(other)", "1 more", 0.5, 0)]
+    assert bench_dcrm.op_label(hlo["dot.3"]) == "dot f32[4]"
+
+
 def test_profile_lists_the_module_operations():
     import subprocess
     import sys

@@ -14,9 +14,10 @@ rotating rounds, since which one wins in training depends on the machine and the
 module in training mode at ``--batch`` (the whole module; the generator's ConvBNReLU; its
 convolution alone; the filter on the pooled grid; PUDF's pool): where DCRM's training overhead
 goes (``docs/BENCHMARKS.md``, "DCRM's overhead"). ``--profile`` instead traces the whole module
-in eval, as evaluation runs it, and lists its XLA operations by time (needs ``xprof``): which of
-them run at matmul speed and which are memory-bound. Prints a table, then one JSON object
-(milliseconds, medians of ``--runs``).
+in eval, as evaluation runs it, ``--runs`` calls after ``--warmup``, and lists its XLA operations
+by their mean time per call (needs ``xprof``, and the module run as a program: the trace flag is
+set before JAX starts): which of them run at matmul speed and which are memory-bound. Prints a
+table, then one JSON object (milliseconds; the parts' figures are medians of ``--runs``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from __future__ import annotations
 import os
 import sys
 
-if "--profile" in sys.argv:  # XLA names its thunks in the trace only if told before it starts
+if __name__ == "__main__" and "--profile" in sys.argv[1:]:  # before XLA starts, or no names
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_cpu_enable_xprof_traceme=true").strip()
 
@@ -38,7 +39,12 @@ from typing import Any  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from sfs_jax.benchmarks.step_profile import parse_hlo, trace_thunks  # noqa: E402
+from sfs_jax.benchmarks.step_profile import (  # noqa: E402
+    _SCOPE,
+    parse_hlo,
+    trace_thunks,
+    xprof_reader,
+)
 from sfs_jax.models import dcrm, dcrm_factored, dcrm_tiled  # noqa: E402
 from sfs_jax.timing import time_fn, time_interleaved  # noqa: E402
 
@@ -98,29 +104,23 @@ def parts(height: int, width: int, num_classes: int, hidden: int, pool: int
 
 def op_label(info: dict[str, Any]) -> str:
     """A short name for one HLO instruction: the most telling of its operations' scopes (an
-    einsum's subscripts, a convolution's name scope), without the module's
+    einsum's subscripts, a convolution's name scope, the pool), without the module's
     ``jit(…)/DCRM/while/body/…/checkpoint/`` prefix; the opcode and shape where XLA kept none."""
     names = info["op_names"]
     if not names:
         return f"{info['opcode']} {info['shape']}"
-    named = [n for n in names if "->" in n or "conv" in n or "pool" in n] or names
-    parts = [q for q in named[0].split("/") if q and not q.startswith("jit(")
-             and q not in ("DCRM", "while", "body", "closed_call", "checkpoint")]
-    return "/".join(parts[-2:]) or info["opcode"]
+    named = [n for n in names if "->" in n or _SCOPE.search(n) or "pool" in n] or names
+    scopes = [q for q in named[0].split("/") if q and not q.startswith("jit(")
+              and q not in ("DCRM", "while", "body", "closed_call", "checkpoint")]
+    return "/".join(scopes[-2:]) or info["opcode"]
 
 
-def profile_eval(height: int, width: int, num_classes: int, hidden: int, pool: int,
-                 calls: int, top: int = 12) -> dict[str, Any]:
-    """The eval module's XLA operations at batch 1, thread time per call summed over the
-    ``calls`` traced calls: ``{"wall_ms", "ops": [{"instruction", "op", "ms", "count"}, …]}``,
-    the ``top`` largest first, the rest as one ``(other)`` row."""
-    c = num_classes
-    z = jax.random.normal(jax.random.key(0), (1, height, width, c))
-    module = dcrm.DCRM(c, hidden=(hidden,), pool=pool)
-    variables = jax.tree_util.tree_map(lambda x: x + 0.01, module.init(jax.random.key(1), z))
-    compiled = jax.jit(lambda v, z: module.apply(v, z)).lower(variables, z).compile()
-    hlo = parse_hlo(compiled.as_text())
-    events, wall = trace_thunks(lambda: compiled(variables, z), calls)
+def aggregate_ops(hlo: dict[str, dict[str, Any]], events: Sequence[tuple[str, float]],
+                  calls: int, top: int = 12) -> list[dict[str, Any]]:
+    """Trace events (``(name, µs)`` over ``calls`` calls) → the HLO instructions by mean time per
+    call, ``{"instruction", "op", "ms", "count"}`` (count: executions per call), the ``top``
+    largest first and the rest as one ``(other)`` row; loops and calls are left out (their
+    bodies' operations are counted)."""
     ms: dict[str, float] = collections.defaultdict(float)
     count: dict[str, int] = collections.defaultdict(int)
     for name, us in events:
@@ -133,6 +133,26 @@ def profile_eval(height: int, width: int, num_classes: int, hidden: int, pool: i
     if order[top:]:
         ops.append({"instruction": "(other)", "op": f"{len(order) - top} more",
                     "ms": sum(ms[n] for n in order[top:]), "count": 0})
+    return ops
+
+
+def profile_eval(height: int, width: int, num_classes: int, hidden: int, pool: int,
+                 calls: int, warmup: int = 1, top: int = 12) -> dict[str, Any]:
+    """The eval module at batch 1, traced over ``calls`` calls after ``warmup``:
+    ``{"wall_ms", "ops"}`` (:func:`aggregate_ops`). Raises if the trace names no operation
+    (XLA was started without ``--xla_cpu_enable_xprof_traceme``: run the module as a program)."""
+    c = num_classes
+    z = jax.random.normal(jax.random.key(0), (1, height, width, c))
+    module = dcrm.DCRM(c, hidden=(hidden,), pool=pool)
+    variables = jax.tree_util.tree_map(lambda x: x + 0.01, module.init(jax.random.key(1), z))
+    compiled = jax.jit(lambda v, z: module.apply(v, z)).lower(variables, z).compile()
+    hlo = parse_hlo(compiled.as_text())
+    events, wall = trace_thunks(lambda: compiled(variables, z), calls, warmup)
+    ops = aggregate_ops(hlo, events, calls, top)
+    if not ops:
+        raise RuntimeError("the trace names no XLA operation: run `python -m "
+                           "sfs_jax.benchmarks.dcrm --profile` (XLA_FLAGS must hold "
+                           "--xla_cpu_enable_xprof_traceme=true before JAX starts)")
     return {"wall_ms": 1e3 * wall, "ops": ops}
 
 
@@ -229,7 +249,7 @@ def _tile(text: str) -> int | None:
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m sfs_jax.benchmarks.dcrm",
+    p = argparse.ArgumentParser(prog="python -m sfs_jax.benchmarks.dcrm", allow_abbrev=False,
                                 description=__doc__.split("\n")[0])
     p.add_argument("--height", type=int, default=640)
     p.add_argument("--width", type=int, default=1280)
@@ -260,8 +280,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                               "pool": args.pool, "runs": args.runs,
                               "device": jax.devices()[0].platform, "ms": {}}
     if args.profile:
+        xprof_reader()
         result.update(profile_eval(args.height, args.width, args.num_classes, args.hidden,
-                                   args.pool, args.runs))
+                                   args.pool, args.runs, args.warmup))
         print(f"whole DCRM module (eval), traced: {result['wall_ms']:.1f} ms a call; "
               "thread time of its operations (XLA runs some side by side):")
         for op in result["ops"]:

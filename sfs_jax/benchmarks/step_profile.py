@@ -42,6 +42,7 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from typing import Any  # noqa: E402
 
 GROUPS = ("conv forward", "conv backward dx", "conv backward dW", "BatchNorm", "resize",
@@ -176,6 +177,8 @@ def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
 
     from sfs_jax.benchmarks import torch_compare as tc
 
+    xprof_reader()
+
     _, b, h, w = tc.CASES[case]
     model, state, images, labels = tc._case_inputs("train", b, h, w)
     batch = {"image": jnp.asarray(images), "label": jnp.asarray(labels)}
@@ -195,16 +198,23 @@ def _jax_worker(case: str, steps: int, method: str) -> dict[str, Any]:
                                   "step_wall_ms": 1e3 * wall})
 
 
-def trace_thunks(call: Any, calls: int, warmup: int = 2) -> tuple[list[tuple[str, float]], float]:
+def xprof_reader() -> Any:
+    """xprof's trace converter, or exit with how to install it (checked before any work)."""
+    try:
+        from xprof.convert import raw_to_tool_data
+    except ImportError:
+        sys.exit("reading JAX's trace needs xprof (pip install 'sfs_jax[profile]')")
+    return raw_to_tool_data
+
+
+def trace_thunks(call: Callable[[], Any], calls: int, warmup: int = 2
+                 ) -> tuple[list[tuple[str, float]], float]:
     """``call()`` (returning arrays) ``warmup`` times, then ``calls`` times under
     ``jax.profiler``: every trace event as ``(name, µs)`` (XLA's thunks are named after their HLO
     instructions when ``--xla_cpu_enable_xprof_traceme`` was set before XLA started) and the
     wall seconds per call while traced."""
     import jax
-    try:
-        from xprof.convert import raw_to_tool_data
-    except ImportError:
-        sys.exit("reading JAX's trace needs xprof (pip install 'sfs_jax[profile]')")
+    raw_to_tool_data = xprof_reader()
     for _ in range(warmup):
         jax.block_until_ready(call())
     with tempfile.TemporaryDirectory() as tmp:
