@@ -169,3 +169,18 @@ def test_tensorboard_holds_each_step_once_after_a_resume(tmp_path, monkeypatch):
     loss_steps = sorted(s for s, t in tensorboard_view(tmp_path / "tb") if t == "loss")
     assert loss_steps == [1, 2, 3, 4]
     assert sorted(s for s, t in tensorboard_view(tmp_path / "tb") if t == "val_miou") == [2, 4]
+
+
+def test_two_writers_in_one_second_keep_both_files(tmp_path, monkeypatch):
+    """tensorboardX names an events file by the second: a restart within it must not overwrite."""
+    from sfs_jax.training import writers
+
+    monkeypatch.setattr("time.time", lambda: 1_797_000_000.5)  # both writers in one second
+    first = writers.tensorboard(tmp_path, 0)
+    writers.scalars(first, {"loss": 1.0}, 1)
+    first.close()
+    second = writers.tensorboard(tmp_path, 1)
+    writers.scalars(second, {"loss": 2.0}, 2)
+    second.close()
+    assert len(list((tmp_path / "tb").glob("events.out.tfevents.*"))) == 2
+    assert sorted(s for s, t in tensorboard_view(tmp_path / "tb") if t == "loss") == [1, 2]

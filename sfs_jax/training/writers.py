@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -20,7 +21,10 @@ def tensorboard(workdir: Path, start: int) -> Any:
         return None
     tb = workdir / "tb"
     earlier = tb.is_dir() and any(tb.glob("events.out.tfevents.*"))
-    return SummaryWriter(str(tb), purge_step=start + 1 if earlier else None)
+    # tensorboardX names the file by the second and the host only: a restart within the same
+    # second would overwrite the earlier file. A nanosecond suffix keeps every file, in order.
+    return SummaryWriter(str(tb), purge_step=start + 1 if earlier else None,
+                         filename_suffix=f".{time.time_ns()}")
 
 
 def scalars(writer: Any, row: dict, step: int) -> None:
