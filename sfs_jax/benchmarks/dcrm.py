@@ -284,7 +284,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         result.update(profile_eval(args.height, args.width, args.num_classes, args.hidden,
                                    args.pool, args.runs, args.warmup))
         print(f"whole DCRM module (eval), traced: {result['wall_ms']:.1f} ms a call; "
-              "thread time of its operations (XLA runs some side by side):")
+              "mean time per call of its operations (a few run side by side):")
         for op in result["ops"]:
             calls = f"×{op['count']}" if op["count"] else ""
             print(f"  {op['ms']:8.1f} ms {calls:>5s}  {op['instruction']:28s} {op['op']}")
