@@ -57,3 +57,20 @@ def test_gpu_settings_from_environment(monkeypatch):
     monkeypatch.setenv("SFS_GPU_NETS", "nonet")
     with pytest.raises(SystemExit, match="nonet"):
         gpu._settings()
+
+
+def test_alternate_reports_the_folded_inference_ratio_per_alternation():
+    args = torch_compare.parse_args(["--cases", "eval_1x640x1280", "--alternations", "3"])
+    medians = iter([{"jax": 80.0, "jax_folded": 76.0}, {"torch": 100.0},
+                    {"torch": 100.0}, {"jax": 90.0, "jax_folded": 81.0},
+                    {"jax": 70.0, "jax_folded": 63.0}, {"torch": 100.0}])
+    calls = []
+
+    def spawn(framework, case, _args):
+        calls.append(framework)
+        return {"median_ms": next(medians)}
+
+    row = torch_compare.alternate("eval_1x640x1280", args, spawn)
+    assert calls == ["jax", "torch", "torch", "jax", "jax", "torch"]
+    assert row["ratios"] == [0.8, 0.9, 0.7] and row["ratio"] == 0.8
+    assert row["ratio_folded"] == 0.76 and "ratio_xla_conv" not in row

@@ -19,7 +19,10 @@ with JAX, then times PyTorch alone):
   the reference implementation's ``OhemCELoss``.
 - ``eval_1x640x1280``: the inference forward (logits upsampled to the input size). Ours takes the
   uint8 image (normalisation inside), PyTorch gets the normalised float tensor under
-  ``torch.inference_mode()``.
+  ``torch.inference_mode()``. Ours is timed twice: the plain eval-mode model (``jax``, what
+  evaluation runs) and with its BatchNorms folded into the convolutions once, before the
+  compiled call (``jax_folded``, what a ``Predictor`` with ``fold_batch_norm`` and an export
+  run); the JSON's ``ratio_folded`` is the second against PyTorch's unfolded forward.
 - ``dcrm_eval_1x640x1280`` / ``dcrm_train_8x128x192``: ours only, BiSeNet + DCRM (output
   placement) against vanilla in one worker; the ratio is DCRM's overhead.
 
@@ -220,6 +223,18 @@ def _jax_fns(kind: str, b: int, h: int, w: int, dcrm: bool, method: str
     return jax_eval(apply, state.variables, jnp.asarray(images), method)
 
 
+def _jax_folded_eval(b: int, h: int, w: int) -> Callable[[], Any]:
+    """The inference path with BatchNorm folded once (``Predictor(fold_batch_norm=True)``)."""
+    from sfs_jax.models import fold
+
+    model, state, images, _ = _case_inputs("eval", b, h, w)
+    x = jnp.asarray(images)
+    pairs = fold.find_pairs(model, state.variables, x, train=False)
+    folded = jax.jit(fold.fold_variables, static_argnums=1)(state.variables, pairs)
+    apply = lambda v, x: fold.apply_folded(model, v, pairs, x, train=False)
+    return jax_eval(apply, folded, x)
+
+
 def worker_fns(framework: str, case: str, baseline: bool = False
                ) -> dict[str, Callable[[], Any]]:
     """The closures one worker process times for ``case`` (one framework only)."""
@@ -229,6 +244,8 @@ def worker_fns(framework: str, case: str, baseline: bool = False
             return {"vanilla": _jax_fns(kind, b, h, w, False, "auto"),
                     "dcrm": _jax_fns(kind, b, h, w, True, "auto")}
         fns = {"jax": _jax_fns(kind, b, h, w, False, "auto")}
+        if kind == "eval":
+            fns["jax_folded"] = _jax_folded_eval(b, h, w)
         if baseline:
             fns["jax_xla_conv"] = _jax_fns(kind, b, h, w, False, "xla")
         return fns
@@ -287,9 +304,10 @@ def alternate(case: str, args: argparse.Namespace,
            "ratio": round(statistics.median(ratios), 3),
            "ratio_range": [round(min(ratios), 3), round(max(ratios), 3)],
            "ratio_is": f"{num} / {den}"}
-    if "jax_xla_conv" in per_alt[0]:
-        row["ratio_xla_conv"] = round(statistics.median(
-            m["jax_xla_conv"] / m["torch"] for m in per_alt), 3)
+    for variant in ("jax_xla_conv", "jax_folded"):
+        if variant in per_alt[0]:
+            row["ratio" + variant[3:]] = round(statistics.median(
+                m[variant] / m["torch"] for m in per_alt), 3)
     return row
 
 
@@ -343,7 +361,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["cases"][name] = row
         print(f"{name}: " + ", ".join(f"{k} {v:.1f} ms" for k, v in row["median_ms"].items())
               + f"; {row['ratio_is']} = {row['ratio']:.3f} "
-              f"({row['ratio_range'][0]:.3f}–{row['ratio_range'][1]:.3f})", flush=True)
+              f"({row['ratio_range'][0]:.3f}–{row['ratio_range'][1]:.3f})"
+              + (f"; jax_folded / torch = {row['ratio_folded']:.3f}"
+                 if "ratio_folded" in row else ""), flush=True)
     result["ratios"] = {k: v["ratio"] for k, v in result["cases"].items()}
     print(json.dumps(result))
     return 0
