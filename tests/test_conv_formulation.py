@@ -133,3 +133,57 @@ def test_same_padding_equals_flax_same(n, k, s):
     params = flax_conv.init(jax.random.key(0), x)
     ours = layers.Conv(4, (k, k), (s, s), padding=layers.same_padding((n, n + 1), (k, k), (s, s)))
     np.testing.assert_allclose(ours.apply(params, x), flax_conv.apply(params, x), atol=1e-5)
+
+
+@pytest.mark.parametrize("rows", [1, 2, 3])
+@pytest.mark.parametrize("case", CASES, ids=[str(c[0]) + str(c[1][:2]) for c in CASES])
+def test_weight_grad_in_bands_equals_xla(case, rows):
+    """dW summed band by band (full bands in the loop, the remainder after it) is XLA's."""
+    from sfs_jax.models import conv as conv_lib
+
+    xs, ks, strides, dilation, padding = case
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.standard_normal(xs), jnp.float32)
+    k = jnp.asarray(rng.standard_normal(ks), jnp.float32)
+    out, pullback = jax.vjp(lambda k: _xla(x, k, strides, dilation, padding), k)
+    dy = jnp.asarray(rng.standard_normal(out.shape), jnp.float32)
+    (ref,) = pullback(dy)
+    got = conv_lib.weight_grad_bands(x, dy, ks[:2], strides, dilation, padding, rows)
+    assert got.dtype == jnp.float32
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4)
+
+
+def test_weight_grad_in_bands_sums_bfloat16_in_float32():
+    from sfs_jax.models import conv as conv_lib
+
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.standard_normal((2, 12, 10, 3)), jnp.bfloat16)
+    dy = jnp.asarray(rng.standard_normal((2, 12, 10, 8)), jnp.bfloat16)
+    pad = ((1, 1), (1, 1))
+    got = conv_lib.weight_grad_bands(x, dy, (3, 3), (1, 1), (1, 1), pad, 5)
+    ref = conv_lib.weight_grad_taps(x.astype(jnp.float32), dy.astype(jnp.float32), (3, 3),
+                                    (1, 1), (1, 1), pad)
+    assert got.dtype == jnp.float32
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4)
+
+
+def test_choose_weight_grad_bands_only_large_maps():
+    from sfs_jax.models import conv as conv_lib
+
+    # DCRM's generator at the study's size: 8×128×192×32 float32 = 24 MB of dy, 192 KB a row.
+    assert conv_lib.choose_weight_grad((8, 128, 192, 32), 4) == 5
+    assert conv_lib.choose_weight_grad((8, 64, 96, 64), 4) == 5  # the 7×7 stem's output
+    assert conv_lib.choose_weight_grad((8, 32, 48, 64), 4) == 0  # 3 MB: one product per tap
+    assert conv_lib.choose_weight_grad((1, 4, 4096, 512), 4) == 1  # 8 MB a row
+    assert conv_lib.choose_weight_grad((8, 128, 192, 32), 4, backend="gpu") == 0
+
+
+def test_banded_weight_grad_in_the_vjp_equals_xla(monkeypatch):
+    """The matmul VJP with dW forced into 2-row bands, both input gradients."""
+    from sfs_jax.models import conv as conv_lib
+
+    monkeypatch.setattr(conv_lib, "choose_weight_grad", lambda *a: 2)
+    for input_grad in ("xla", "col2im"):
+        monkeypatch.setattr(conv_lib, "choose_input_grad", lambda *a, g=input_grad: g)
+        for case in (CASES[1], CASES[2], CASES[4], CASES[-3]):
+            test_conv2d_values_and_gradients_equal_xla(case, "matmul_vjp")

@@ -6,8 +6,10 @@ Traces one training forward of the network to collect its convolution shapes (wi
 multiplicity), then times ``jax.grad`` of each distinct shape (a random cotangent, both the
 input and the kernel gradient) in rotating rounds under each formulation of
 ``models.conv``: XLA's convolution and its autodiff backward (``xla``), the im2col forward with
-autodiff (``im2col``), and the matmul VJP (per-tap dW) with either input gradient (``taps_xla``,
-``taps_col2im``).
+autodiff (``im2col``), the matmul VJP with per-tap dW over the whole map and either input
+gradient (``taps_xla``, ``taps_col2im``), and the matmul VJP as shipped (``auto``: dW in bands
+of output rows where :func:`~sfs_jax.models.conv.choose_weight_grad` says so, dx as
+:func:`~sfs_jax.models.conv.choose_input_grad` says). ``--dcrm`` adds DCRM's convolutions.
 The last line is one JSON object: per shape the median ms of each, and the sum over the network
 weighted by multiplicity.
 """
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import statistics
 import sys
@@ -29,7 +32,7 @@ import numpy as np
 
 from sfs_jax.models import conv as conv_lib
 
-VARIANTS = ("xla", "im2col", "taps_xla", "taps_col2im")
+VARIANTS = ("xla", "im2col", "taps_xla", "taps_col2im", "auto")
 
 
 def network_convs(model_name: str, batch: int, height: int, width: int,
@@ -52,14 +55,19 @@ def grad_fn(shape: tuple, variant: str) -> Any:
     """A jitted ``(x, k, ct) -> (dx, dk)`` for one convolution shape under ``variant``."""
     _, _, strides, padding, dilation, groups = shape
     method = {"xla": "xla", "im2col": "im2col"}.get(variant, "auto")
-    choose = variant.split("_")[1] if "_" in variant else "xla"
+    patches = []
+    if variant.startswith("taps_"):
+        choose = variant.split("_")[1]
+        patches = [mock.patch.object(conv_lib, "choose_input_grad", lambda *a: choose),
+                   mock.patch.object(conv_lib, "choose_weight_grad", lambda *a: 0)]
 
     def loss(x, k, ct):
         return jnp.vdot(conv_lib.conv2d(x, k, strides, padding, dilation, groups), ct)
 
     grad = jax.grad(loss, argnums=(0, 1))
-    with conv_lib.conv_method(method), \
-            mock.patch.object(conv_lib, "choose_input_grad", lambda *a: choose):
+    with conv_lib.conv_method(method), contextlib.ExitStack() as stack:
+        for patch in patches:
+            stack.enter_context(patch)
         x_shape, k_shape = shape[0], shape[1]
         args = (jnp.zeros(x_shape), jnp.zeros(k_shape))
         out = jax.eval_shape(lambda x, k: conv_lib.conv2d(x, k, strides, padding, dilation,
@@ -97,12 +105,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=128)
     p.add_argument("--width", type=int, default=192)
     p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--dcrm", action="store_true", help="the network with DCRM (its generator)")
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
-    shapes = network_convs(args.model, args.batch, args.height, args.width)
+    shapes = network_convs(args.model, args.batch, args.height, args.width, args.dcrm)
     rows = time_shapes(shapes, args.rounds)
     totals = {v: round(sum(r["median_ms"][v] * r["count"] for r in rows), 1) for v in VARIANTS}
     print(json.dumps({"what": "conv grads per shape", "model": args.model, "batch": args.batch,
-                      "height": args.height, "width": args.width, "rounds": args.rounds,
+                      "height": args.height, "width": args.width, "dcrm": args.dcrm,
+                      "rounds": args.rounds,
                       "totals_ms": totals, "shapes": rows}))
     return 0
 

@@ -6,7 +6,10 @@ PyTorch on a 2-core CPU, while XLA's float32 matmul runs as fast as PyTorch's. S
 convolution here has a hand-written VJP made of matmuls:
 
 - weight gradient ``dW[tap] = x_tapᵀ · dy``, one matmul per kernel tap (``x_tap``: a strided
-  slice of the padded input, read in place; no im2col matrix is built or transposed);
+  slice of the padded input, read in place; no im2col matrix is built or transposed); where
+  ``dy`` is large (full-resolution maps: the stem, DCRM's filter generator) the products run
+  band by band of output rows, so that each band's slices stay in cache across the taps
+  (:func:`choose_weight_grad`);
 - input gradient ``dx = col2im(dy · Wᵀ)``: the same slices scattered back (each one padded into
   place, strides as interior padding, then summed), or for large maps XLA's own transposed
   convolution where that is faster (:func:`choose_input_grad`).
@@ -20,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import functools
 from collections.abc import Iterator, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -107,6 +111,33 @@ def choose_input_grad(x_shape: Sequence[int], kernel_shape: Sequence[int],
     return "xla" if stride1 and kh * kw > 1 and min(ho, wo) >= 8 else "col2im"
 
 
+#: dW runs in bands of output rows (:func:`weight_grad_bands`) where ``dy`` holds at least
+#: BAND_MIN_BYTES, each band's ``dy`` about BAND_BYTES.
+BAND_MIN_BYTES = 8 << 20
+BAND_BYTES = 1 << 20
+
+
+def choose_weight_grad(dy_shape: Sequence[int], itemsize: int, backend: str | None = None
+                       ) -> int:
+    """Output rows per band of the weight gradient, or 0 for one product per tap over the map.
+
+    Per tap, each of the kh·kw products reads the whole ``dy`` and a slice of the input again;
+    once they outgrow the cache the products are bound by memory (the 3×3 11→32 conv of DCRM's
+    generator on 8×128×192: 16 GFLOP/s). Band by band (about 1 MB of ``dy`` each) the same
+    products ran 3× faster there and 1.25–1.9× at the 7×7 stem, at one thread and two; on maps
+    of a few MB (3×3 64→64 at 32×48 and smaller) the two were level (``python -m
+    sfs_jax.benchmarks.conv_grads --dcrm``, docs/BENCHMARKS.md, "DCRM's overhead"). The
+    rule is about a CPU's cache: on other backends (``jax.default_backend()`` when ``backend``
+    is None) dW stays per tap, where a loop of small products would cost kernel launches."""
+    if (backend or jax.default_backend()) != "cpu":
+        return 0
+    b, ho, wo, co = (int(n) for n in dy_shape)
+    row_bytes = b * wo * co * itemsize
+    if row_bytes * ho < BAND_MIN_BYTES:
+        return 0
+    return max(1, BAND_BYTES // row_bytes)
+
+
 def _pad_input(x: jax.Array, padding: Pads) -> jax.Array:
     if any(padding[0]) or any(padding[1]):
         return jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
@@ -180,6 +211,52 @@ def weight_grad_taps(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
     return jnp.stack(grads).reshape(kh, kw, ci, co)
 
 
+def weight_grad_bands(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
+                      strides: tuple[int, int], dilation: tuple[int, int], padding: Pads,
+                      rows: int) -> jax.Array:
+    """``dW`` (HWIO) as :func:`weight_grad_taps`, summed over bands of ``rows`` output rows
+    (the whole batch in each): a loop whose body forms every tap's product for one band, so
+    the band's input rows and ``dy`` are read from cache by all the taps. Sums in float32."""
+    kh, kw = ksize
+    (sh, sw), (dh, dw) = strides, dilation
+    b, _, _, ci = x.shape
+    _, ho, wo, co = dy.shape
+    acc = jnp.promote_types(dy.dtype, jnp.float32)
+    xp = _pad_input(x, padding)
+
+    def band(total: jax.Array, first: Any, count: int) -> jax.Array:
+        xs = lax.dynamic_slice_in_dim(xp, first * sh, (count - 1) * sh + (kh - 1) * dh + 1, 1)
+        ds = lax.dynamic_slice_in_dim(dy, first, count, 1).reshape(b * count * wo, co)
+        grads = []
+        for i in range(kh):
+            for j in range(kw):
+                tap = lax.slice(xs, (0, i * dh, j * dw, 0),
+                                (b, i * dh + (count - 1) * sh + 1, j * dw + (wo - 1) * sw + 1,
+                                 ci), (1, sh, sw, 1))
+                # [Ci, Co] with Co minor, as per tap (the 3-channel stem's fast orientation).
+                grads.append(lax.dot_general(tap.reshape(b * count * wo, ci), ds,
+                                             (((0,), (0,)), ((), ())),
+                                             preferred_element_type=acc))
+        return total + jnp.stack(grads)
+
+    rows = max(1, min(int(rows), ho))
+    full = ho // rows
+    total = lax.fori_loop(0, full, lambda r, t: band(t, r * rows, rows),
+                          jnp.zeros((kh * kw, ci, co), acc))
+    if ho > full * rows:
+        total = band(total, full * rows, ho - full * rows)
+    return total.reshape(kh, kw, ci, co)
+
+
+def weight_grad(x: jax.Array, dy: jax.Array, ksize: tuple[int, int], strides: tuple[int, int],
+                dilation: tuple[int, int], padding: Pads) -> jax.Array:
+    """``dW`` (HWIO) per tap or in bands of output rows, as :func:`choose_weight_grad` says."""
+    rows = choose_weight_grad(dy.shape, jnp.dtype(dy.dtype).itemsize)
+    if rows:
+        return weight_grad_bands(x, dy, ksize, strides, dilation, padding, rows)
+    return weight_grad_taps(x, dy, ksize, strides, dilation, padding)
+
+
 def _matmul(cols: jax.Array, kernel2d: jax.Array) -> jax.Array:
     return lax.dot_general(cols, kernel2d, (((3,), (0,)), ((), ())))
 
@@ -207,7 +284,7 @@ def _vjp_bwd(strides, padding, dilation, method, residuals, dy):
     x, kernel = residuals
     kh, kw, ci, co = kernel.shape
     with jax.named_scope("conv_dW"):  # scopes name the two halves in profiles
-        dw = weight_grad_taps(x, dy, (kh, kw), strides, dilation, padding).astype(kernel.dtype)
+        dw = weight_grad(x, dy, (kh, kw), strides, dilation, padding).astype(kernel.dtype)
     with jax.named_scope("conv_dx"):
         if choose_input_grad(x.shape, kernel.shape, strides) == "xla":
             _, pullback = jax.vjp(lambda x: _xla_conv(x, kernel, strides, padding, dilation), x)
