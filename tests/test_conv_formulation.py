@@ -171,14 +171,57 @@ def test_choose_weight_grad_bands_only_large_maps():
     from sfs_jax.models import conv as conv_lib
 
     # DCRM's generator at the study's size: 8×128×192×32 float32 = 24 MB of dy, 192 KB a row.
-    assert conv_lib.choose_weight_grad((8, 128, 192, 32), 4) == 5
-    assert conv_lib.choose_weight_grad((8, 64, 96, 64), 4) == 5  # the 7×7 stem's output
-    assert conv_lib.choose_weight_grad((8, 32, 48, 64), 4) == 0  # 3 MB: one product per tap
-    assert conv_lib.choose_weight_grad((1, 4, 4096, 512), 4) == 1  # 8 MB a row
+    assert conv_lib.choose_weight_grad((8, 128, 192, 32), 4, backend="cpu") == 5
+    assert conv_lib.choose_weight_grad((8, 64, 96, 64), 4, backend="cpu") == 5  # the stem's
+    assert conv_lib.choose_weight_grad((4, 32, 48, 64), 4, backend="cpu") == 0  # 1.5 MB
+    assert conv_lib.choose_weight_grad((8, 32, 48, 64), 4, backend="cpu") == 0  # 3 MB
+    assert conv_lib.choose_weight_grad((1, 4, 4096, 512), 4, backend="cpu") == 1  # 8 MB a row
     assert conv_lib.choose_weight_grad((8, 128, 192, 32), 4, backend="gpu") == 0
 
 
-def test_banded_weight_grad_in_the_vjp_equals_xla(monkeypatch):
+def test_weight_grad_in_bands_with_uneven_padding_and_float16():
+    """Padding as same_padding gives at stride 2 ((0, 1) on the band axis), float16 inputs."""
+    from sfs_jax.models import conv as conv_lib
+
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((2, 10, 9, 4)).astype(np.float32)
+    pad = ((0, 1), (1, 0))
+    out, pullback = jax.vjp(lambda k: _xla(jnp.asarray(x), k, (2, 2), (1, 1), pad),
+                            jnp.zeros((3, 3, 4, 6), jnp.float32))
+    dy = rng.standard_normal(out.shape).astype(np.float32)
+    (ref,) = pullback(jnp.asarray(dy))
+    got = conv_lib.weight_grad_bands(jnp.asarray(x), jnp.asarray(dy), (3, 3), (2, 2), (1, 1),
+                                     pad, 2)
+    np.testing.assert_allclose(got, ref, rtol=1e-5, atol=1e-4)
+    half = conv_lib.weight_grad_bands(jnp.asarray(x, jnp.float16), jnp.asarray(dy, jnp.float16),
+                                      (3, 3), (2, 2), (1, 1), pad, 2)
+    assert half.dtype == jnp.float32
+    np.testing.assert_allclose(half, ref, rtol=2e-2, atol=5e-2)
+
+
+def test_weight_grad_in_bands_under_shard_map_with_vma_checks():
+    """The banded loop's carry varies over devices as its bands do (check_vma on)."""
+    from jax.sharding import Mesh, PartitionSpec
+
+    from sfs_jax.models import conv as conv_lib
+
+    mesh = Mesh(np.array(jax.devices()[:1]), ("data",))
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.standard_normal((2, 6, 5, 3)), jnp.float32)
+    dy = jnp.asarray(rng.standard_normal((2, 6, 5, 4)), jnp.float32)
+    pad = ((1, 1), (1, 1))
+
+    def local(x, dy):
+        dw = conv_lib.weight_grad_bands(x, dy, (3, 3), (1, 1), (1, 1), pad, 2)
+        return jax.lax.psum(dw, "data")
+
+    sharded = jax.shard_map(local, mesh=mesh, in_specs=PartitionSpec("data"),
+                            out_specs=PartitionSpec(), check_vma=True)
+    ref = conv_lib.weight_grad_taps(x, dy, (3, 3), (1, 1), (1, 1), pad)
+    np.testing.assert_allclose(jax.jit(sharded)(x, dy), ref, rtol=1e-5, atol=1e-4)
+
+
+def test_bands_in_the_vjp_equal_xla(monkeypatch):
     """The matmul VJP with dW forced into 2-row bands, both input gradients."""
     from sfs_jax.models import conv as conv_lib
 

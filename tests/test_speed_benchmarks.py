@@ -74,3 +74,16 @@ def test_alternate_reports_the_folded_inference_ratio_per_alternation():
     assert calls == ["jax", "torch", "torch", "jax", "jax", "torch"]
     assert row["ratios"] == [0.8, 0.9, 0.7] and row["ratio"] == 0.8
     assert row["ratio_folded"] == 0.76 and "ratio_xla_conv" not in row
+
+
+def test_conv_grads_variants_time_the_same_gradients(monkeypatch):
+    from sfs_jax.benchmarks import conv_grads
+    from sfs_jax.models import conv as conv_lib
+
+    # bands forced where the shipped rule picks them, so that 'auto' differs from 'taps'
+    monkeypatch.setattr(conv_lib, "choose_weight_grad", lambda *a: 2)
+    shape = ((1, 6, 5, 3), (3, 3, 3, 4), (1, 1), ((1, 1), (1, 1)), (1, 1), 1)
+    grads = {v: conv_grads.grad_fn(shape, v)() for v in conv_grads.VARIANTS}
+    for variant, (dx, dk) in grads.items():
+        np.testing.assert_allclose(dx, grads["xla"][0], rtol=1e-5, atol=1e-4, err_msg=variant)
+        np.testing.assert_allclose(dk, grads["xla"][1], rtol=1e-5, atol=1e-4, err_msg=variant)

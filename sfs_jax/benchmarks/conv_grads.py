@@ -7,9 +7,11 @@ multiplicity), then times ``jax.grad`` of each distinct shape (a random cotangen
 input and the kernel gradient) in rotating rounds under each formulation of
 ``models.conv``: XLA's convolution and its autodiff backward (``xla``), the im2col forward with
 autodiff (``im2col``), the matmul VJP with per-tap dW over the whole map and either input
-gradient (``taps_xla``, ``taps_col2im``), and the matmul VJP as shipped (``auto``: dW in bands
-of output rows where :func:`~sfs_jax.models.conv.choose_weight_grad` says so, dx as
-:func:`~sfs_jax.models.conv.choose_input_grad` says). ``--dcrm`` adds DCRM's convolutions.
+gradient (``taps_xla``, ``taps_col2im``) or the chosen one (``taps``), and the matmul VJP as
+shipped (``auto``: dW in bands of output rows where
+:func:`~sfs_jax.models.conv.choose_weight_grad` says so, dx as
+:func:`~sfs_jax.models.conv.choose_input_grad` says; ``auto`` against ``taps`` is the bands
+alone). ``--dcrm`` adds DCRM's convolutions.
 The last line is one JSON object: per shape the median ms of each, and the sum over the network
 weighted by multiplicity.
 """
@@ -32,7 +34,7 @@ import numpy as np
 
 from sfs_jax.models import conv as conv_lib
 
-VARIANTS = ("xla", "im2col", "taps_xla", "taps_col2im", "auto")
+VARIANTS = ("xla", "im2col", "taps_xla", "taps_col2im", "taps", "auto")
 
 
 def network_convs(model_name: str, batch: int, height: int, width: int,
@@ -56,10 +58,11 @@ def grad_fn(shape: tuple, variant: str) -> Any:
     _, _, strides, padding, dilation, groups = shape
     method = {"xla": "xla", "im2col": "im2col"}.get(variant, "auto")
     patches = []
+    if variant.startswith("taps"):
+        patches.append(mock.patch.object(conv_lib, "choose_weight_grad", lambda *a: 0))
     if variant.startswith("taps_"):
         choose = variant.split("_")[1]
-        patches = [mock.patch.object(conv_lib, "choose_input_grad", lambda *a: choose),
-                   mock.patch.object(conv_lib, "choose_weight_grad", lambda *a: 0)]
+        patches.append(mock.patch.object(conv_lib, "choose_input_grad", lambda *a: choose))
 
     def loss(x, k, ct):
         return jnp.vdot(conv_lib.conv2d(x, k, strides, padding, dilation, groups), ct)

@@ -21,8 +21,9 @@ with JAX, then times PyTorch alone):
   uint8 image (normalisation inside), PyTorch gets the normalised float tensor under
   ``torch.inference_mode()``. Ours is timed twice: the plain eval-mode model (``jax``, what
   evaluation runs) and with its BatchNorms folded into the convolutions once, before the
-  compiled call (``jax_folded``, what a ``Predictor`` with ``fold_batch_norm`` and an export
-  run); the JSON's ``ratio_folded`` is the second against PyTorch's unfolded forward.
+  compiled call (``jax_folded``, what a ``Predictor`` with ``fold_batch_norm`` runs; an export
+  folds them into constants instead); the JSON's ``ratio_folded`` is the second against
+  PyTorch's unfolded forward.
 - ``dcrm_eval_1x640x1280`` / ``dcrm_train_8x128x192``: ours only, BiSeNet + DCRM (output
   placement) against vanilla in one worker; the ratio is DCRM's overhead.
 
@@ -306,7 +307,7 @@ def alternate(case: str, args: argparse.Namespace,
            "ratio_is": f"{num} / {den}"}
     for variant in ("jax_xla_conv", "jax_folded"):
         if variant in per_alt[0]:
-            row["ratio" + variant[3:]] = round(statistics.median(
+            row["ratio_" + variant.removeprefix("jax_")] = round(statistics.median(
                 m[variant] / m["torch"] for m in per_alt), 3)
     return row
 

@@ -7,9 +7,9 @@ convolution here has a hand-written VJP made of matmuls:
 
 - weight gradient ``dW[tap] = x_tapᵀ · dy``, one matmul per kernel tap (``x_tap``: a strided
   slice of the padded input, read in place; no im2col matrix is built or transposed); where
-  ``dy`` is large (full-resolution maps: the stem, DCRM's filter generator) the products run
-  band by band of output rows, so that each band's slices stay in cache across the taps
-  (:func:`choose_weight_grad`);
+  ``dy`` is large (at the study's batch of 8: DCRM's filter generator at full resolution, the
+  stem at half) the products run band by band of output rows, so that each band's slices stay
+  in cache across the taps (:func:`choose_weight_grad`);
 - input gradient ``dx = col2im(dy · Wᵀ)``: the same slices scattered back (each one padded into
   place, strides as interior padding, then summed), or for large maps XLA's own transposed
   convolution where that is faster (:func:`choose_input_grad`).
@@ -23,7 +23,6 @@ from __future__ import annotations
 import contextlib
 import functools
 from collections.abc import Iterator, Sequence
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -102,8 +101,9 @@ def choose_input_grad(x_shape: Sequence[int], kernel_shape: Sequence[int],
 
     Measured per shape at BiSeNet's training sizes (``python -m sfs_jax.benchmarks.conv_grads``,
     docs/BENCHMARKS.md): XLA's transposed convolution was the faster dx at stride 1 on maps from
-    8 pixels a side up, col2im on smaller maps and at stride 2. (dW is always per tap: 1.5–2.3×
-    faster than XLA's weight gradient on every BiSeNet shape, the 3-channel stem included.)
+    8 pixels a side up, col2im on smaller maps and at stride 2. (dW, per tap or in bands as
+    :func:`choose_weight_grad` says, was 1.5–2.3× faster than XLA's weight gradient on every
+    BiSeNet shape, the 3-channel stem included.)
     """
     kh, kw, _, _ = (int(s) for s in kernel_shape)
     ho, wo = int(x_shape[1]) // int(strides[0]), int(x_shape[2]) // int(strides[1])
@@ -123,10 +123,10 @@ def choose_weight_grad(dy_shape: Sequence[int], itemsize: int, backend: str | No
 
     Per tap, each of the kh·kw products reads the whole ``dy`` and a slice of the input again;
     once they outgrow the cache the products are bound by memory (the 3×3 11→32 conv of DCRM's
-    generator on 8×128×192: 16 GFLOP/s). Band by band (about 1 MB of ``dy`` each) the same
-    products ran 3× faster there and 1.25–1.9× at the 7×7 stem, at one thread and two; on maps
-    of a few MB (3×3 64→64 at 32×48 and smaller) the two were level (``python -m
-    sfs_jax.benchmarks.conv_grads --dcrm``, docs/BENCHMARKS.md, "DCRM's overhead"). The
+    generator on 8×128×192: 16 GFLOP/s). Band by band (about 1 MB of ``dy`` each) dW alone ran
+    3× faster there and 1.25–1.9× at the 7×7 stem, at one thread and two, and dx + dW 1.5× and
+    1.2× at two (``python -m sfs_jax.benchmarks.conv_grads --dcrm``); on maps of a few MB (3×3
+    64→64 at 32×48 and smaller) the two were level (docs/BENCHMARKS.md, "DCRM's overhead"). The
     rule is about a CPU's cache: on other backends (``jax.default_backend()`` when ``backend``
     is None) dW stays per tap, where a loop of small products would cost kernel launches."""
     if (backend or jax.default_backend()) != "cpu":
@@ -216,7 +216,8 @@ def weight_grad_bands(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
                       rows: int) -> jax.Array:
     """``dW`` (HWIO) as :func:`weight_grad_taps`, summed over bands of ``rows`` output rows
     (the whole batch in each): a loop whose body forms every tap's product for one band, so
-    the band's input rows and ``dy`` are read from cache by all the taps. Sums in float32."""
+    the band's input rows and ``dy`` are read from cache by all the taps. Sums in float32 at
+    least (bfloat16 and float16 inputs give a float32 result)."""
     kh, kw = ksize
     (sh, sw), (dh, dw) = strides, dilation
     b, _, _, ci = x.shape
@@ -224,7 +225,7 @@ def weight_grad_bands(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
     acc = jnp.promote_types(dy.dtype, jnp.float32)
     xp = _pad_input(x, padding)
 
-    def band(total: jax.Array, first: Any, count: int) -> jax.Array:
+    def band(first: int | jax.Array, count: int) -> jax.Array:
         xs = lax.dynamic_slice_in_dim(xp, first * sh, (count - 1) * sh + (kh - 1) * dh + 1, 1)
         ds = lax.dynamic_slice_in_dim(dy, first, count, 1).reshape(b * count * wo, co)
         grads = []
@@ -237,20 +238,22 @@ def weight_grad_bands(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
                 grads.append(lax.dot_general(tap.reshape(b * count * wo, ci), ds,
                                              (((0,), (0,)), ((), ())),
                                              preferred_element_type=acc))
-        return total + jnp.stack(grads)
+        return jnp.stack(grads)
 
     rows = max(1, min(int(rows), ho))
     full = ho // rows
-    total = lax.fori_loop(0, full, lambda r, t: band(t, r * rows, rows),
-                          jnp.zeros((kh * kw, ci, co), acc))
+    # The first band starts the sum, so that under shard_map the loop's carry varies over
+    # devices as its bands do (a zero start would not, and check_vma refuses the loop).
+    total = lax.fori_loop(1, full, lambda r, t: t + band(r * rows, rows), band(0, rows))
     if ho > full * rows:
-        total = band(total, full * rows, ho - full * rows)
+        total = total + band(full * rows, ho - full * rows)
     return total.reshape(kh, kw, ci, co)
 
 
 def weight_grad(x: jax.Array, dy: jax.Array, ksize: tuple[int, int], strides: tuple[int, int],
                 dilation: tuple[int, int], padding: Pads) -> jax.Array:
-    """``dW`` (HWIO) per tap or in bands of output rows, as :func:`choose_weight_grad` says."""
+    """``dW`` (HWIO) per tap or in bands of output rows, as :func:`choose_weight_grad` says (the
+    banded sum is float32 for half-precision inputs; the VJP casts to the kernel's dtype)."""
     rows = choose_weight_grad(dy.shape, jnp.dtype(dy.dtype).itemsize)
     if rows:
         return weight_grad_bands(x, dy, ksize, strides, dilation, padding, rows)
