@@ -32,14 +32,17 @@ def _xla(x, k, strides, dilation, padding):
                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 
+def _inputs(case, seed):
+    rng = np.random.default_rng(seed)
+    return (jnp.asarray(rng.standard_normal(case[0]), jnp.float32),
+            jnp.asarray(rng.standard_normal(case[1]), jnp.float32), rng)
+
+
 @pytest.mark.parametrize("method", ["auto", "im2col", "matmul_vjp"])
 @pytest.mark.parametrize("case", CASES, ids=[str(c[0]) + str(c[1][:2]) for c in CASES])
 def test_conv2d_values_and_gradients_equal_xla(case, method):
-    xs, ks, strides, dilation, padding = case
-    rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.standard_normal(xs), jnp.float32)
-    k = jnp.asarray(rng.standard_normal(ks), jnp.float32)
-    ct = None
+    _, _, strides, dilation, padding = case
+    x, k, rng = _inputs(case, 0)
 
     def ours(x, k):
         with layers.conv_method(method):
@@ -141,10 +144,8 @@ def test_weight_grad_in_bands_equals_xla(case, rows):
     """dW summed band by band (full bands in the loop, the remainder after it) is XLA's."""
     from sfs_jax.models import conv as conv_lib
 
-    xs, ks, strides, dilation, padding = case
-    rng = np.random.default_rng(1)
-    x = jnp.asarray(rng.standard_normal(xs), jnp.float32)
-    k = jnp.asarray(rng.standard_normal(ks), jnp.float32)
+    _, ks, strides, dilation, padding = case
+    x, k, rng = _inputs(case, 1)
     out, pullback = jax.vjp(lambda k: _xla(x, k, strides, dilation, padding), k)
     dy = jnp.asarray(rng.standard_normal(out.shape), jnp.float32)
     (ref,) = pullback(dy)
