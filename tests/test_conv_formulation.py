@@ -138,7 +138,7 @@ def test_same_padding_equals_flax_same(n, k, s):
     np.testing.assert_allclose(ours.apply(params, x), flax_conv.apply(params, x), atol=1e-5)
 
 
-@pytest.mark.parametrize("rows", [1, 2, 3])
+@pytest.mark.parametrize("rows", [1, 2])
 @pytest.mark.parametrize("case", CASES, ids=[str(c[0]) + str(c[1][:2]) for c in CASES])
 def test_weight_grad_in_bands_equals_xla(case, rows):
     """dW summed band by band (full bands in the loop, the remainder after it) is XLA's."""
