@@ -144,19 +144,25 @@ def _pad_input(x: jax.Array, padding: Pads) -> jax.Array:
     return x
 
 
+def _tap(xp: jax.Array, i: int, j: int, out_h: int, out_w: int, strides: tuple[int, int],
+         dilation: tuple[int, int]) -> jax.Array:
+    """``[B, out_h, out_w, Ci]``: what kernel tap ``(i, j)`` reads of the padded input."""
+    (sh, sw), (dh, dw) = strides, dilation
+    b, _, _, ci = xp.shape
+    return lax.slice(xp, (0, i * dh, j * dw, 0),
+                     (b, i * dh + (out_h - 1) * sh + 1, j * dw + (out_w - 1) * sw + 1, ci),
+                     (1, sh, sw, 1))
+
+
 def im2col(x: jax.Array, ksize: tuple[int, int], strides: tuple[int, int],
            dilation: tuple[int, int], padding: Pads) -> jax.Array:
     """``[B, Ho, Wo, kh·kw·Ci]``: the strided slices of the padded input, tap-major."""
     kh, kw = ksize
-    (sh, sw), (dh, dw) = strides, dilation
-    b, h, w, ci = x.shape
-    ho = conv_out(h, kh, sh, dh, padding[0])
-    wo = conv_out(w, kw, sw, dw, padding[1])
+    _, h, w, _ = x.shape
+    ho = conv_out(h, kh, strides[0], dilation[0], padding[0])
+    wo = conv_out(w, kw, strides[1], dilation[1], padding[1])
     x = _pad_input(x, padding)
-    taps = [lax.slice(x, (0, i * dh, j * dw, 0),
-                      (b, i * dh + (ho - 1) * sh + 1, j * dw + (wo - 1) * sw + 1, ci),
-                      (1, sh, sw, 1))
-            for i in range(kh) for j in range(kw)]
+    taps = [_tap(x, i, j, ho, wo, strides, dilation) for i in range(kh) for j in range(kw)]
     return taps[0] if len(taps) == 1 else jnp.concatenate(taps, axis=-1)
 
 
@@ -194,7 +200,6 @@ def weight_grad_taps(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
     """``dW`` (HWIO) as one ``dyᵀ · x_tap`` matmul per tap: ``dyᵀ`` is transposed once and each
     strided slice of the input is read in place, so no im2col matrix is built or transposed."""
     kh, kw = ksize
-    (sh, sw), (dh, dw) = strides, dilation
     b, _, _, ci = x.shape
     _, ho, wo, co = dy.shape
     dyt = dy.reshape(b * ho * wo, co).T
@@ -202,9 +207,7 @@ def weight_grad_taps(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
     grads = []
     for i in range(kh):
         for j in range(kw):
-            tap = lax.slice(xp, (0, i * dh, j * dw, 0),
-                            (b, i * dh + (ho - 1) * sh + 1, j * dw + (wo - 1) * sw + 1, ci),
-                            (1, sh, sw, 1))
+            tap = _tap(xp, i, j, ho, wo, strides, dilation)
             # Transposed per tap, so that XLA emits the product with Co as its minor
             # dimension (3× faster for the 3-channel stem than a [Co, Ci] product).
             grads.append((dyt @ tap.reshape(b * ho * wo, ci)).T)
@@ -219,7 +222,7 @@ def weight_grad_bands(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
     the band's input rows and ``dy`` are read from cache by all the taps. Sums in float32 at
     least (bfloat16 and float16 inputs give a float32 result)."""
     kh, kw = ksize
-    (sh, sw), (dh, dw) = strides, dilation
+    sh, dh = strides[0], dilation[0]
     b, _, _, ci = x.shape
     _, ho, wo, co = dy.shape
     acc = jnp.promote_types(dy.dtype, jnp.float32)
@@ -231,9 +234,7 @@ def weight_grad_bands(x: jax.Array, dy: jax.Array, ksize: tuple[int, int],
         grads = []
         for i in range(kh):
             for j in range(kw):
-                tap = lax.slice(xs, (0, i * dh, j * dw, 0),
-                                (b, i * dh + (count - 1) * sh + 1, j * dw + (wo - 1) * sw + 1,
-                                 ci), (1, sh, sw, 1))
+                tap = _tap(xs, i, j, count, wo, strides, dilation)
                 # [Ci, Co] with Co minor, as per tap (the 3-channel stem's fast orientation).
                 grads.append(lax.dot_general(tap.reshape(b * count * wo, ci), ds,
                                              (((0,), (0,)), ((), ())),
