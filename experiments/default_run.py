@@ -8,12 +8,20 @@ synthetic scenes and are judged on the same 64 val scenes of their own size, one
     python -m sfs_jax.sweep experiments/default_run.py --workdir workdirs/sweeps/default_run
     python -m sfs_jax.studies.budget workdirs/sweeps/default_run/*/seed=0 --out DIR
 
-Val mIoU decides; test is not looked at. The chosen run is ``CHOSEN``:
+Val mIoU decides; test is not looked at. One seed per candidate picked the scenes, batch, rate
+and scale range; the step count was then chosen over seeds 0–2 of the README command (the curbs'
+IoU swings by up to 30 points between evaluations at this budget, so one seed cannot choose it):
+
+    for s in 0 1 2; do for n in 500 650 750; do
+      python -m sfs_jax.train --workdir W/steps=$n/seed=$s --config.seed=$s --config.train.steps=$n
+    done; done
+
+(files in ``docs/results/default_run/seeds/``). The chosen run is ``CHOSEN``:
 ``sfs_jax.config.DEFAULT_RUN`` makes the command line's default equal to its config
 (tests/test_default_run.py).
 """
 
-CHOSEN = "64x96 b8 lr0.02 500 scale0.75-1.5"
+CHOSEN = "64x96 b8 lr0.02 650 scale0.75-1.5"
 
 
 def _scenes(size: tuple[int, int], batch: int) -> dict:
@@ -42,6 +50,12 @@ def get_sweep():
             "64x96 b4 lr0.01 800": {**_scenes((64, 96), 4), "train.lr": 0.01, "train.steps": 800},
             "64x96 b8 lr0.02 500 scale0.75-1.5": {**_scenes((64, 96), 8), "train.lr": 0.02,
                                                   "train.steps": 500,
+                                                  "data.scale_range": (0.75, 1.5)},
+            "64x96 b8 lr0.02 650 scale0.75-1.5": {**_scenes((64, 96), 8), "train.lr": 0.02,
+                                                  "train.steps": 650,
+                                                  "data.scale_range": (0.75, 1.5)},
+            "64x96 b8 lr0.02 750 scale0.75-1.5": {**_scenes((64, 96), 8), "train.lr": 0.02,
+                                                  "train.steps": 750,
                                                   "data.scale_range": (0.75, 1.5)},
         },
         "seeds": [0],

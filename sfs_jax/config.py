@@ -137,7 +137,7 @@ DEFAULT_RUN = {
     "data.batch_size": 8,
     "data.scale_range": (0.75, 1.5),
     "train.lr": 0.02,
-    "train.steps": 500,
+    "train.steps": 650,
     "train.eval_every": 100,
     "train.checkpoint_every": 100,
     "train.log_every": 50,
