@@ -1,16 +1,19 @@
 """Choosing the built-in default run: scene size, batch, steps and learning rate within 5 minutes.
 
 The default (``python -m sfs_jax.train`` with no flags) is a newcomer's first picture, so it should
-learn the curbs within about five minutes of a 2-core CPU. Each candidate fits that wall-clock
-budget at its own step time (docs/BENCHMARKS.md, "The default run"); all train on unbounded
-synthetic scenes and are judged on the same 64 val scenes of their own size, one seed each:
+learn the curbs within about five minutes of a 2-core CPU. Each screening candidate fits that
+wall-clock budget at its own step time (docs/BENCHMARKS.md, "The default run"); all train on
+unbounded synthetic scenes and are judged on the same 64 val scenes of their own size, one seed
+each:
 
     python -m sfs_jax.sweep experiments/default_run.py --workdir workdirs/sweeps/default_run
     python -m sfs_jax.studies.budget workdirs/sweeps/default_run/*/seed=0 --out DIR
 
 Val mIoU decides; test is not looked at. One seed per candidate picked the scenes, batch, rate
-and scale range; the step count was then chosen over seeds 0–2 of the README command (the curbs'
-IoU swings by up to 30 points between evaluations at this budget, so one seed cannot choose it):
+and scale range; the step count was then chosen over seeds 0–2 of the README command (the
+traversable curb's IoU swings by up to 31 points between evaluations at this budget, so one seed
+cannot choose it; the 650- and 750-step candidates below are that check, the 750-step one over
+five minutes):
 
     for s in 0 1 2; do for n in 500 650 750; do
       python -m sfs_jax.train --workdir W/steps=$n/seed=$s --config.seed=$s --config.train.steps=$n
