@@ -131,8 +131,8 @@ def base_config() -> ml_collections.ConfigDict:
 #: What the built-in default run (``python -m sfs_jax.train`` with no flags) changes in the
 #: schema's values: the candidate of ``experiments/default_run.py`` with the best val mIoU, its
 #: steps the most that stay near five minutes of a 2-core CPU over three seeds (docs/BENCHMARKS.md,
-#: "The default run"). Unbounded scenes instead of 64 repeated
-#: ones; every key is one that sweep sets, so its runs do not depend on this table.
+#: "The default run"). Unbounded scenes instead of 64 repeated ones; every key is one that sweep
+#: sets, so its runs do not depend on this table.
 DEFAULT_RUN = {
     "data.source": "synthetic_stream",
     "data.batch_size": 8,
