@@ -94,6 +94,29 @@ def test_binning_of_a_hand_made_scene():
     assert "| all | 6 | 50.0 | 33.3 | 6 | 50.0 | 33.3 |" in text
 
 
+def test_each_panel_of_the_figure_shows_its_tallest_bar():
+    """The reverse confusion next to the radius is often several times the other panel's
+    largest: neither panel's scale may cut a bar."""
+    import copy
+
+    small = copy.deepcopy(distance.count_frames(hand_scene(), TABLE))
+    # the left panel's rates made ten times smaller than the right's
+    for row in small["bins"]:
+        if row["traversable"]["confusion"] is not None:
+            row["traversable"]["confusion"] *= 0.1
+    fig = distance.rates_figure([("hand", small), ("again", small)], "hand")
+    try:
+        tops = []
+        for ax in fig.axes:
+            tallest = max(p.get_height() for p in ax.patches if np.isfinite(p.get_height()))
+            assert 0 < tallest <= ax.get_ylim()[1]
+            tops.append(ax.get_ylim()[1])
+        assert tops[0] < tops[1]  # independent scales
+    finally:
+        import matplotlib.pyplot as plt
+        plt.close(fig)
+
+
 def test_bins_split_the_benchmark_labels_at_the_labelling_radius():
     """On 128×192 scenes (radius 0.06 · 192 = 11.52 px) the ground truth itself has traversable
     curbs only up to 11.5 px from braille and non-traversable ones only beyond."""

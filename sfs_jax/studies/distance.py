@@ -211,36 +211,45 @@ def side_by_side(labelled: Sequence[tuple[str, Mapping[str, Any]]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_rates(labelled: Sequence[tuple[str, Mapping[str, Any]]], path: str | Path,
-               title: str = "") -> Path:
+def rates_figure(labelled: Sequence[tuple[str, Mapping[str, Any]]], title: str = "") -> Any:
     """Grouped bars: per bin, each run's share of traversable curb pixels predicted
-    non-traversable (left) and the reverse (right); a bin without pixels has no bar."""
+    non-traversable (left) and the reverse (right); a bin without pixels has no bar. Each panel
+    has its own scale, up to its tallest bar: the reverse confusion next to the labelling radius
+    is several times the other panel's largest."""
     import matplotlib.pyplot as plt  # Agg: set by sfs_jax.viz
 
     names = [row["bin"] for row in labelled[0][1]["bins"]]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     width = 0.8 / max(1, len(labelled))
     x = np.arange(len(names))
     edges = list(labelled[0][1]["edges"])
     for ax, key, what in zip(axes, CURBS, ("traversable → non-traversable",
                                              "non-traversable → traversable"), strict=True):
+        tallest = 0.0
         for r, (label, result) in enumerate(labelled):
             rates = [row[key]["confusion"] for row in result["bins"]]
             heights = [100 * v if v is not None else np.nan for v in rates]
+            tallest = max([tallest, *(h for h in heights if not np.isnan(h))])
             ax.bar(x - 0.4 + width * (r + 0.5), heights, width, label=label)
         if RADIUS in edges:  # the labelling radius, between its two bins
             ax.axvline(edges.index(RADIUS) + 0.5, color="grey", lw=0.8, ls="--")
         ax.set_xticks(x, names, fontsize=8)
         ax.set_xlim(-0.5, len(names) - 0.5)
-        ax.set_ylim(0, max(1.0, ax.get_ylim()[1]))
+        ax.set_ylim(0, max(1.0, 1.08 * tallest))
         ax.set_xlabel("distance of the curb pixel to the nearest braille pixel (px)")
+        ax.set_ylabel("% of the class's pixels")
         ax.set_title(what, fontsize=9)
         ax.grid(axis="y", alpha=0.3)
-    axes[0].set_ylabel("% of the class's pixels")
     axes[0].legend(fontsize=8)
     if title:
         fig.suptitle(title, fontsize=10)
-    return viz.save_figure(fig, path, dpi=110)
+    return fig
+
+
+def plot_rates(labelled: Sequence[tuple[str, Mapping[str, Any]]], path: str | Path,
+               title: str = "") -> Path:
+    """:func:`rates_figure`, saved to ``path``."""
+    return viz.save_figure(rates_figure(labelled, title), path, dpi=110)
 
 
 # ----------------------------------------------------------------------------- command line
