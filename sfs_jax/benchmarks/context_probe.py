@@ -131,6 +131,8 @@ def plot(result: dict[str, Any], path: str | Path) -> None:
         err = [[100 * (r["val_acc"] - r["val_ci95"][0]) for r in pts],
                [100 * (r["val_ci95"][1] - r["val_acc"]) for r in pts]]
         name = "RGB patch only" if radius is None else f"patch + braille within {radius:.3g} px"
+        if radius is not None and abs(radius - result["context_radius_px"]) < 0.01:
+            name += " (the labelling rule itself)"
         ax.errorbar([r["patch"] for r in pts], acc, yerr=err, marker="o", capsize=3, label=name)
     ax.axhline(50, color="grey", ls="--", lw=1, label="chance")
     ax.set_xticks(patches)
@@ -138,7 +140,7 @@ def plot(result: dict[str, Any], path: str | Path) -> None:
     ax.set_ylabel("val accuracy, curb pixels (%)")
     ax.set_title(f"traversable vs non-traversable curb, {result['height']}×{result['width']}")
     ax.set_ylim(40, 101)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="center left")  # between the 100 % line and the patch-only curve
     viz.save_figure(fig, path, dpi=110)
 
 
