@@ -190,3 +190,31 @@ def test_cli_refuses_run_dirs_without_checkpoints(tmp_path, capsys):
     with pytest.raises(SystemExit):
         distance.main([str(bare), "--edges", "8", "4"])
     assert "increasing" in capsys.readouterr().err
+
+
+def test_saved_results_are_redrawn_without_checkpoints(tmp_path, capsys):
+    """Archived runs keep no checkpoints: their saved results redraw the comparison as the
+    prediction would have written it, and a result of another split is refused by name."""
+    result = distance.count_frames(hand_scene(), TABLE)
+    result.update(split="val", checkpoint="best", step=7, workdir="gone")
+    for label in ("a", "b"):
+        distance.write_run(result, tmp_path / label, label)
+    saved = [str(tmp_path / label / "distance_val.json") for label in ("a", "b")]
+    out = tmp_path / "out"
+    assert distance.main([*saved, "--out", str(out), "--no-progress"]) == 0, \
+        capsys.readouterr().err
+    reread = json.loads(json.dumps(result))
+    assert (out / "distance_val.md").read_text() == distance.side_by_side(
+        [("a", reread), ("b", reread)])
+    assert (out / "distance_val.png").stat().st_size > 0
+    assert not (out / "a").exists()  # nothing predicted, nothing rewritten
+    # Without --out the comparison lands in the results' common folder.
+    assert distance.main(saved) == 0
+    assert (tmp_path / "distance_val.md").is_file()
+    capsys.readouterr()
+    assert distance.main([*saved, "--split", "test"]) == 2
+    err = capsys.readouterr().err
+    assert saved[0] in err and "--split val" in err
+    (tmp_path / "bad.json").write_text("{}")
+    assert distance.main([saved[0], str(tmp_path / "bad.json")]) == 2
+    assert "bad.json: not a distance result" in capsys.readouterr().err

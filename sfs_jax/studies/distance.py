@@ -25,6 +25,12 @@ frame scored at its own resolution, and writes ``distance_<split>.{json,md}`` pe
 run folder, or ``OUT/<label>/`` with ``--out``); with several runs also
 ``distance_<split>.{md,png}`` side by side (into ``--out``, default the runs' common folder):
 the share of each curb class's pixels predicted as the other curb, per bin and run.
+
+A RUN_DIR may also be a saved ``distance_<split>.json`` (an archived result): it is read, not
+predicted again, so committed comparisons can be redrawn without their checkpoints:
+
+    python -m sfs_jax.studies.distance A/distance_val.json B/distance_val.json \
+        --labels A B --out DIR
 """
 
 from __future__ import annotations
@@ -260,16 +266,45 @@ def result_name(split: str, suffix: str = "json") -> str:
 
 
 def run_label(workdir: str | Path) -> str:
-    """``DCRM/seed=3`` for a sweep's ``…/DCRM/seed=3``, else the folder's name."""
+    """``DCRM/seed=3`` for a sweep's ``…/DCRM/seed=3``, else the folder's name (a saved
+    result's own folder)."""
     path = Path(workdir).resolve()
+    if is_saved_result(path):
+        path = path.parent
     if path.name.startswith("seed=") and path.parent.name:
         return f"{path.parent.name}/{path.name}"
     return path.name
 
 
+def is_saved_result(path: str | Path) -> bool:
+    """Whether ``path`` names a saved result (a ``.json`` file) rather than a workdir."""
+    return Path(path).suffix == ".json"
+
+
+def load_result(path: str | Path, split: str) -> dict[str, Any]:
+    """A saved ``distance_<split>.json``, checked to be this diagnostic's result for ``split``;
+    a ``ValueError`` names the file otherwise."""
+    path = Path(path)
+    try:
+        result = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: not a readable JSON result ({e})") from e
+    missing = [k for k in ("bins", "total", "split", "step") if k not in result] \
+        if isinstance(result, dict) else ["bins"]
+    if missing:
+        raise ValueError(f"{path}: not a distance result (no {', '.join(missing)})")
+    if result["split"] != split:
+        raise ValueError(f"{path}: holds split '{result['split']}', not '{split}' "
+                         f"(give --split {result['split']})")
+    return result
+
+
 def check_run_dir(workdir: str | Path) -> str | None:
-    """Why ``workdir`` cannot be diagnosed (no config.json, no checkpoints), else None."""
+    """Why ``workdir`` cannot be diagnosed (no config.json, no checkpoints), else None; a saved
+    result is checked to exist."""
     workdir = Path(workdir)
+    if is_saved_result(workdir):
+        return None if workdir.is_file() else f"{workdir}: no such result file"
     if not (workdir / "config.json").is_file():
         return f"{workdir}: no config.json (not a training workdir)"
     ckpts = workdir / "checkpoints"
@@ -312,7 +347,8 @@ def write_run(result: Mapping[str, Any], folder: Path, label: str) -> list[Path]
 def _parse(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="python -m sfs_jax.studies.distance", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("runs", nargs="+", metavar="RUN_DIR", help="training workdirs")
+    p.add_argument("runs", nargs="+", metavar="RUN_DIR",
+                   help="training workdirs, or saved distance_<split>.json results to redraw")
     p.add_argument("--split", default="val")
     p.add_argument("--checkpoint", default="best", help="best | last | STEP")
     p.add_argument("--labels", nargs="+", default=None,
@@ -355,6 +391,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out) if args.out else None
     labelled = []
     for workdir, label in zip(args.runs, labels, strict=True):
+        if is_saved_result(workdir):
+            try:
+                labelled.append((label, load_result(workdir, args.split)))
+            except ValueError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            print(f"{label}: read {workdir}")
+            continue
         folder = out / safe_name(label) if out else Path(workdir)
         try:
             with workdir_lock.hold([] if out else [workdir]):
@@ -370,7 +414,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"→ {', '.join(str(p) for p in written)}")
         labelled.append((label, result))
     if len(labelled) > 1:
-        where = out or Path(os.path.commonpath([str(Path(w).resolve()) for w in args.runs]))
+        where = out or Path(os.path.commonpath(
+            [str(Path(w).resolve().parent if is_saved_result(w) else Path(w).resolve())
+             for w in args.runs]))
         text = side_by_side(labelled)
         md = files.write_text_atomic(where / result_name(args.split, "md"), text)
         png = plot_rates(labelled, where / result_name(args.split, "png"),
