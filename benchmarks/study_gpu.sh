@@ -2,7 +2,7 @@
 # The DCRM study's pending runs on one GPU machine, in one call of at most SFS_STUDY_BUDGET_S
 # seconds (default 540): the queued runs train SFS_STUDY_PARALLEL at a time on the one GPU (pairs
 # first: both rows of a seed pair are queued together), each finished run's small files are
-# archived as it finishes (the sweep's --archive), the regime pilot's distance diagnostic runs on
+# archived as it finishes (the sweep's --archive), the regime's seed-0 distance diagnostic runs on
 # its checkpoints, and everything worth keeping is packed into one file to bring back:
 #
 #   bash benchmarks/study_gpu.sh                    # on the GPU machine, from the repository root
@@ -10,20 +10,23 @@
 #   SFS_STUDY_FETCH_WHEELS=1 bash benchmarks/study_gpu.sh   # here, before: wheels the GPU image lacks
 #
 # Then, here:   mkdir -p /tmp/study && tar xzf study_results.tgz -C /tmp/study
-#               python -m sfs_jax.studies.archive /tmp/study/table2_regime docs/results/table2_regime/runs
+#               python -m sfs_jax.studies.archive /tmp/study/table2_regime_6400_gpu docs/results/table2_regime_6400_gpu/runs
 #               python -m sfs_jax.studies.archive /tmp/study/table2_gpu docs/results/table2_gpu/runs
+#               python -m sfs_jax.studies.archive /tmp/study/table2_regime_gpu docs/results/table2_regime_gpu/runs
 # (archive adds and never overwrites, so a second call's results join the first's).
 #
-# The queue: the paper's data regime (experiments/table2_regime.py, seeds 0, 1, 2, pilot first)
-# and the paper's static row with its vanilla partners (experiments/table2_synthetic.py, rows
-# `vanilla` and `static conv 3x3`, seeds 0, 1, 2). GPU float sums differ from a CPU's, so the
-# static row's pairs are trained here on both sides and archived apart from the CPU's Table 2.
+# The queue, in order: the paper's data regime at the 6,400 steps its doubling rule calls for
+# (experiments/table2_regime.py with train.steps=6400, seeds 0, 1, 2: `regime6400`), the paper's
+# static row with its vanilla partners (experiments/table2_synthetic.py, rows `vanilla` and
+# `static conv 3x3`, seeds 0, 1, 2: `static`), and the regime at Table 2's 3,200 steps
+# (`regime`). GPU float sums differ from a CPU's, so every pair is trained here on both sides and
+# archived apart from the CPU's runs.
 # A run the budget cuts stops at a step boundary (--time-limit) and is not archived; the machine
 # starts bare each call, so it trains again from the start next time.
 #
 # Environment: SFS_STUDY_OUT (default $OUT, else ./study_out), SFS_STUDY_BUDGET_S (540),
 # SFS_STUDY_PARALLEL (3 runs at once), SFS_STUDY_WORKERS (data workers per run, 4),
-# SFS_STUDY_QUEUE (default "regime static"), SFS_STUDY_SEEDS ("0 1 2"), SFS_STUDY_MIN_S (a run starts only with at least
+# SFS_STUDY_QUEUE (default "regime6400 static regime"), SFS_STUDY_SEEDS ("0 1 2"), SFS_STUDY_MIN_S (a run starts only with at least
 # this many seconds left, 150).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -57,7 +60,7 @@ BUDGET="${SFS_STUDY_BUDGET_S:-540}"
 PARALLEL="${SFS_STUDY_PARALLEL:-3}"
 WORKERS="${SFS_STUDY_WORKERS:-4}"
 MIN_LEFT="${SFS_STUDY_MIN_S:-150}"
-QUEUE="${SFS_STUDY_QUEUE:-regime static}"
+QUEUE="${SFS_STUDY_QUEUE:-regime6400 static regime}"
 SEEDS="${SFS_STUDY_SEEDS:-0 1 2}"
 TINY="${SFS_STUDY_TINY:-0}"
 DEADLINE=$(( $(date +%s) + BUDGET - 45 ))  # the packing at the end keeps 45 s
@@ -97,9 +100,10 @@ jobs_file="$WORK/jobs"
 : > "$jobs_file"
 for part in $QUEUE; do
   case "$part" in
-    regime) exp=experiments/table2_regime.py; name=table2_regime; rows="vanilla DCRM";;
+    regime6400) exp=experiments/table2_regime.py; name=table2_regime_6400_gpu; rows="vanilla DCRM";;
     static) exp=experiments/table2_synthetic.py; name=table2_gpu; rows="vanilla static_conv_3x3";;
-    *) echo "study_gpu.sh: unknown queue part '$part' (regime, static)" >&2; exit 2;;
+    regime) exp=experiments/table2_regime.py; name=table2_regime_gpu; rows="vanilla DCRM";;
+    *) echo "study_gpu.sh: unknown queue part '$part' (regime6400, static, regime)" >&2; exit 2;;
   esac
   for seed in $SEEDS; do
     for row in $rows; do echo "$exp $WORK/$name $ARCHIVES/$name $row/seed=$seed" >> "$jobs_file"; done
@@ -113,6 +117,10 @@ run_job() {  # experiment workdir archive run-name (names are unique substrings:
   # Table 2's CPU runs: 3,200 steps, val every 200, checkpoints every 100, two kept.
   [[ "$exp" == *table2_synthetic.py && "$TINY" != 1 ]] && extra=(--set train.steps=3200
       --set train.eval_every=200 --set train.checkpoint_every=100 --set train.keep=2)
+  # The regime's rung: the CPU rung's 6,400 steps (tiny mode: a few more steps than its others).
+  if [[ "$workdir" == *table2_regime_6400_gpu ]]; then
+    if [[ "$TINY" == 1 ]]; then extra=(--set train.steps=6); else extra=(--set train.steps=6400); fi
+  fi
   local log="$WORK/logs/$(basename "$workdir")_${run//\//_}.log"
   start=$(date +%s)
   python3 -m sfs_jax.sweep "$exp" --workdir "$workdir" --only "$run" "${SETS[@]}" \
@@ -128,15 +136,17 @@ export SETS_STR="${SETS[*]}"
 xargs -P "$PARALLEL" -L 1 bash -c 'read -ra SETS <<< "$SETS_STR"; run_job "$@"' _ \
   < "$jobs_file" || true
 
-# The regime pilot's distance diagnostic needs its checkpoints, which stay on this machine.
-pilot="$WORK/table2_regime"
-if [[ -f "$pilot/vanilla/seed=0/eval_test.json" && -f "$pilot/DCRM/seed=0/eval_test.json" ]] \
-   && (( DEADLINE - $(date +%s) > 20 )); then
-  timeout $(( DEADLINE - $(date +%s) + 30 )) python3 -m sfs_jax.studies.distance \
-    "$pilot/vanilla/seed=0" "$pilot/DCRM/seed=0" --labels vanilla DCRM --split val \
-    --out "$ARCHIVES/table2_regime/distance" --no-progress > "$WORK/logs/distance.log" 2>&1 \
-    || echo "distance diagnostic: exit $? ($WORK/logs/distance.log)"
-fi
+# The regime's seed-0 distance diagnostics need their checkpoints, which stay on this machine.
+for name in table2_regime_6400_gpu table2_regime_gpu; do
+  pair="$WORK/$name"
+  if [[ -f "$pair/vanilla/seed=0/eval_test.json" && -f "$pair/DCRM/seed=0/eval_test.json" ]] \
+     && (( DEADLINE - $(date +%s) > 20 )); then
+    timeout $(( DEADLINE - $(date +%s) + 30 )) python3 -m sfs_jax.studies.distance \
+      "$pair/vanilla/seed=0" "$pair/DCRM/seed=0" --labels vanilla DCRM --split val \
+      --out "$ARCHIVES/$name/distance" --no-progress > "$WORK/logs/distance_$name.log" 2>&1 \
+      || echo "distance diagnostic of $name: exit $? ($WORK/logs/distance_$name.log)"
+  fi
+done
 
 cp -r "$WORK/logs" "$ARCHIVES/logs"
 tar czf "$OUT_DIR/study_results.tgz" -C "$ARCHIVES" .
