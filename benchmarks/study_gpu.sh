@@ -117,10 +117,8 @@ run_job() {  # experiment workdir archive run-name (names are unique substrings:
   # Table 2's CPU runs: 3,200 steps, val every 200, checkpoints every 100, two kept.
   [[ "$exp" == *table2_synthetic.py && "$TINY" != 1 ]] && extra=(--set train.steps=3200
       --set train.eval_every=200 --set train.checkpoint_every=100 --set train.keep=2)
-  # The regime's rung: the CPU rung's 6,400 steps (tiny mode: a few more steps than its others).
-  if [[ "$workdir" == *table2_regime_6400_gpu ]]; then
-    if [[ "$TINY" == 1 ]]; then extra=(--set train.steps=6); else extra=(--set train.steps=6400); fi
-  fi
+  # The regime's rung: the CPU rung's 6,400 steps.
+  [[ "$workdir" == *table2_regime_6400_gpu && "$TINY" != 1 ]] && extra=(--set train.steps=6400)
   local log="$WORK/logs/$(basename "$workdir")_${run//\//_}.log"
   start=$(date +%s)
   python3 -m sfs_jax.sweep "$exp" --workdir "$workdir" --only "$run" "${SETS[@]}" \

@@ -265,12 +265,16 @@ def result_name(split: str, suffix: str = "json") -> str:
     return f"distance_{split}.{suffix}"
 
 
+def run_folder(workdir: str | Path) -> Path:
+    """The run's folder, resolved: the workdir itself, or a saved result's own folder."""
+    path = Path(workdir).resolve()
+    return path.parent if is_saved_result(path) else path
+
+
 def run_label(workdir: str | Path) -> str:
     """``DCRM/seed=3`` for a sweep's ``…/DCRM/seed=3``, else the folder's name (a saved
     result's own folder)."""
-    path = Path(workdir).resolve()
-    if is_saved_result(path):
-        path = path.parent
+    path = run_folder(workdir)
     if path.name.startswith("seed=") and path.parent.name:
         return f"{path.parent.name}/{path.name}"
     return path.name
@@ -300,11 +304,8 @@ def load_result(path: str | Path, split: str) -> dict[str, Any]:
 
 
 def check_run_dir(workdir: str | Path) -> str | None:
-    """Why ``workdir`` cannot be diagnosed (no config.json, no checkpoints), else None; a saved
-    result is checked to exist."""
+    """Why ``workdir`` cannot be diagnosed (no config.json, no checkpoints), else None."""
     workdir = Path(workdir)
-    if is_saved_result(workdir):
-        return None if workdir.is_file() else f"{workdir}: no such result file"
     if not (workdir / "config.json").is_file():
         return f"{workdir}: no config.json (not a training workdir)"
     ckpts = workdir / "checkpoints"
@@ -378,7 +379,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     from sfs_jax import workdir_lock
     from sfs_jax.checkpoint import CheckpointError
 
-    problems = [why for w in args.runs if (why := check_run_dir(w))]
+    saved, problems = {}, []
+    for w in args.runs:  # saved results are read here, with the workdirs' checks
+        if is_saved_result(w):
+            try:
+                saved[w] = load_result(w, args.split)
+            except ValueError as e:
+                problems.append(str(e))
+        elif why := check_run_dir(w):
+            problems.append(why)
     if problems:  # every run is checked before the first one is predicted
         for why in problems:
             print(f"error: {why}", file=sys.stderr)
@@ -391,12 +400,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = Path(args.out) if args.out else None
     labelled = []
     for workdir, label in zip(args.runs, labels, strict=True):
-        if is_saved_result(workdir):
-            try:
-                labelled.append((label, load_result(workdir, args.split)))
-            except ValueError as e:
-                print(f"error: {e}", file=sys.stderr)
-                return 2
+        if workdir in saved:
+            labelled.append((label, saved[workdir]))
             print(f"{label}: read {workdir}")
             continue
         folder = out / safe_name(label) if out else Path(workdir)
@@ -414,9 +419,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"→ {', '.join(str(p) for p in written)}")
         labelled.append((label, result))
     if len(labelled) > 1:
-        where = out or Path(os.path.commonpath(
-            [str(Path(w).resolve().parent if is_saved_result(w) else Path(w).resolve())
-             for w in args.runs]))
+        where = out or Path(os.path.commonpath([str(run_folder(w)) for w in args.runs]))
         text = side_by_side(labelled)
         md = files.write_text_atomic(where / result_name(args.split, "md"), text)
         png = plot_rates(labelled, where / result_name(args.split, "png"),
