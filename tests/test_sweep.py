@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
 from pathlib import Path
 
 import ml_collections
 import pytest
 
+import sfs_jax
 from sfs_jax import config as config_lib
-from sfs_jax.studies import naming, runner, sweep_cli
+from sfs_jax.studies import naming, record, runner, sweep_cli
 from sfs_jax.studies import spec as spec_lib
 
 REPO = Path(__file__).resolve().parents[1]
@@ -188,6 +190,35 @@ def test_runs_all_then_skips_finished(tmp_path):
     with pytest.raises(spec_lib.SweepError, match="train.steps"):
         runner.run_sweep(tiny_sweep(), tmp_path, run_fn=again, progress=False,
                             set_overrides=["train.steps=4"])
+
+
+def test_each_run_records_the_code_it_trained_on(tmp_path, monkeypatch):
+    """A pair's partner trained later must run on its partner's code: run.json (so sweep.json and
+    the archive too) names the commit and whether the checkout was modified, and a run resumed on
+    other code lists both versions."""
+    repo = Path(__file__).resolve().parents[1]
+    here = record.code_version()
+    assert here["version"] == sfs_jax.__version__
+    if (repo / ".git").exists():
+        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
+                              text=True, check=True).stdout.strip()
+        assert here["commit"] == head and isinstance(here["modified"], bool)
+    assert record.code_version(tmp_path) == {"version": sfs_jax.__version__}  # no checkout
+    sweep_dir = tmp_path / "sweep"
+    with pytest.raises(KeyboardInterrupt):
+        runner.run_sweep(tiny_sweep(), sweep_dir, run_fn=FakeRun(interrupt={"bisenet-False-0"}),
+                         progress=False, aggregate=False)
+    later = {"version": "9", "commit": "f" * 40, "modified": True}
+    monkeypatch.setattr(runner, "code_version", lambda: later)
+    assert runner.run_sweep(tiny_sweep(), sweep_dir, run_fn=FakeRun(), progress=False,
+                            aggregate=False).ok
+    runs = {r["name"]: r for r in json.loads((sweep_dir / "sweep.json").read_text())["runs"]}
+    resumed, fresh = (f"model.name=bisenet,dcrm.enabled=False/seed={k}" for k in (0, 1))
+    assert runs[resumed]["code"] == [here, later] and runs[fresh]["code"] == [later]
+    assert json.loads((sweep_dir / resumed / "run.json").read_text())["code"] == [here, later]
+    assert runner.run_sweep(tiny_sweep(), sweep_dir, run_fn=FakeRun(), progress=False,
+                            aggregate=False).ok  # nothing left to train: the record stays
+    assert json.loads((sweep_dir / resumed / "run.json").read_text())["code"] == [here, later]
 
 
 @pytest.mark.parametrize("exc", [KeyboardInterrupt, SystemExit])

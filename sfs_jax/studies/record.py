@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import datetime
+import subprocess
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import ml_collections
 
+import sfs_jax
 from sfs_jax import files
 from sfs_jax import run as run_lib
 from sfs_jax.studies import claim
@@ -43,8 +45,40 @@ def run_state(workdir: Path) -> str:
     return "partial" if workdir.exists() else "pending"
 
 
+def code_version(root: Path | None = None) -> dict[str, Any]:
+    """The code a run trains on: the package version and, where the package is a git checkout,
+    its commit and whether tracked files differ from it (``modified``). Rows of a seed pair are
+    compared only on the same code, and a partner trained later must know which commit to check
+    out; an installed package (no checkout, or no ``git``) records its version alone."""
+    root = Path(sfs_jax.__file__).resolve().parents[1] if root is None else Path(root)
+    version: dict[str, Any] = {"version": sfs_jax.__version__}
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True,
+                              timeout=30, check=True).stdout.strip()
+
+    try:
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != root.resolve():
+            return version  # the package sits inside some other repository
+        version["commit"] = git("rev-parse", "HEAD")
+        version["modified"] = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return version
+
+
+def with_code(previous: Sequence[Mapping[str, Any]] | None,
+              current: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """A run's ``code`` record: every distinct code version it trained on, in order of the
+    starts (a run resumed on other code lists both, so a mixed run is visible as one)."""
+    codes = [dict(c) for c in previous or []]
+    if not codes or codes[-1] != dict(current):
+        codes.append(dict(current))
+    return codes
+
+
 RUN_RECORD = "run.json"
-RECORD_KEYS = ("state", "started", "finished", "seconds", "error")
+RECORD_KEYS = ("state", "started", "finished", "seconds", "error", "code")
 
 
 class SweepRecord:
