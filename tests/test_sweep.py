@@ -199,10 +199,10 @@ def test_each_run_records_the_code_it_trained_on(tmp_path, monkeypatch):
     repo = Path(__file__).resolve().parents[1]
     here = record.code_version()
     assert here["version"] == sfs_jax.__version__
-    if (repo / ".git").exists():
-        head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
-                              text=True, check=True).stdout.strip()
-        assert here["commit"] == head and isinstance(here["modified"], bool)
+    head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
+                          text=True)
+    if head.returncode == 0 and Path(sfs_jax.__file__).resolve().parents[1] == repo:
+        assert here["commit"] == head.stdout.strip() and isinstance(here["modified"], bool)
     assert record.code_version(tmp_path) == {"version": sfs_jax.__version__}  # no checkout
     sweep_dir = tmp_path / "sweep"
     with pytest.raises(KeyboardInterrupt):
