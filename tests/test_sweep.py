@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -200,8 +201,8 @@ def test_each_run_records_the_code_it_trained_on(tmp_path, monkeypatch):
     here = record.code_version()
     assert here["version"] == sfs_jax.__version__
     head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
-                          text=True)
-    if head.returncode == 0 and Path(sfs_jax.__file__).resolve().parents[1] == repo:
+                          text=True) if shutil.which("git") else None
+    if head and head.returncode == 0 and Path(sfs_jax.__file__).resolve().parents[1] == repo:
         assert here["commit"] == head.stdout.strip() and isinstance(here["modified"], bool)
     assert record.code_version(tmp_path) == {"version": sfs_jax.__version__}  # no checkout
     sweep_dir = tmp_path / "sweep"
