@@ -197,12 +197,11 @@ def test_each_run_records_the_code_it_trained_on(tmp_path, monkeypatch):
     """A pair's partner trained later must run on its partner's code: run.json (so sweep.json and
     the archive too) names the commit and whether the checkout was modified, and a run resumed on
     other code lists both versions."""
-    repo = Path(__file__).resolve().parents[1]
     here = record.code_version()
     assert here["version"] == sfs_jax.__version__
-    head = subprocess.run(["git", "-C", str(repo), "rev-parse", "HEAD"], capture_output=True,
+    head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "HEAD"], capture_output=True,
                           text=True) if shutil.which("git") else None
-    if head and head.returncode == 0 and Path(sfs_jax.__file__).resolve().parents[1] == repo:
+    if head and head.returncode == 0 and Path(sfs_jax.__file__).resolve().parents[1] == REPO:
         assert here["commit"] == head.stdout.strip() and isinstance(here["modified"], bool)
     assert record.code_version(tmp_path) == {"version": sfs_jax.__version__}  # no checkout
     sweep_dir = tmp_path / "sweep"
@@ -210,7 +209,7 @@ def test_each_run_records_the_code_it_trained_on(tmp_path, monkeypatch):
         runner.run_sweep(tiny_sweep(), sweep_dir, run_fn=FakeRun(interrupt={"bisenet-False-0"}),
                          progress=False, aggregate=False)
     later = {"version": "9", "commit": "f" * 40, "modified": True}
-    monkeypatch.setattr(runner, "code_version", lambda: later)
+    monkeypatch.setattr(record, "code_version", lambda: later)
     assert runner.run_sweep(tiny_sweep(), sweep_dir, run_fn=FakeRun(), progress=False,
                             aggregate=False).ok
     runs = {r["name"]: r for r in json.loads((sweep_dir / "sweep.json").read_text())["runs"]}

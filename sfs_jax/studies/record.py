@@ -108,16 +108,27 @@ class SweepRecord:
     def state(self, name: str) -> str:
         return self._by_name[name].get("state", "pending")
 
+    def _own(self, name: str) -> dict[str, Any]:
+        """This worker's record of run ``name``, read from its run.json the first time."""
+        if name not in self._mine:
+            self._mine[name] = dict(files.read_json(self.path.parent / name / RUN_RECORD) or {})
+        return self._mine[name]
+
+    def start(self, name: str) -> None:
+        """Record run ``name`` as running from now, with the code it starts on (the checkout as it
+        is now) added to the versions it trained on."""
+        self.update(name, state="running", started=now(), error=None, finished=None,
+                    code=with_code(self._own(name).get("code"), code_version()))
+
     def update(self, name: str, **fields: Any) -> None:
         """Change this worker's record of run ``name`` (``None`` removes a field), then save."""
-        run_dir = self.path.parent / name
-        mine = self._mine.setdefault(name, dict(files.read_json(run_dir / RUN_RECORD) or {}))
+        mine = self._own(name)
         for key, value in fields.items():
             if value is None:
                 mine.pop(key, None)
             else:
                 mine[key] = value
-        files.write_json_atomic(run_dir / RUN_RECORD, mine)
+        files.write_json_atomic(self.path.parent / name / RUN_RECORD, mine)
         self.save()
 
     def save(self) -> None:

@@ -21,15 +21,7 @@ from sfs_jax import config as config_lib
 from sfs_jax import files
 from sfs_jax.studies import aggregate as aggregate_lib
 from sfs_jax.studies import archive, claim, slurm
-from sfs_jax.studies.record import (
-    RUN_RECORD,
-    SweepRecord,
-    code_version,
-    config_diff,
-    now,
-    run_state,
-    with_code,
-)
+from sfs_jax.studies.record import SweepRecord, config_diff, now, run_state
 from sfs_jax.studies.spec import (
     RunSpec,
     Sweep,
@@ -314,9 +306,7 @@ def _train_one(record: SweepRecord, run: RunSpec, config: ml_collections.ConfigD
     workdir.mkdir(parents=True, exist_ok=True)
     (workdir / "error.json").unlink(missing_ok=True)
     start = time.time()
-    previous = files.read_json(workdir / RUN_RECORD) or {}
-    record.update(run.name, state="running", started=now(), error=None, finished=None,
-                  code=with_code(previous.get("code"), code_version()))
+    record.start(run.name)
     try:
         run_fn(config, workdir)
         if not (workdir / "eval.json").is_file():
