@@ -176,3 +176,40 @@ def test_stats_cli_with_earlier_pairs(tmp_path):
     out = json.loads((sweep / "paired_test.json").read_text())["rows"]["DCRM"]["miou"]
     assert out["n"] == 3 and sorted(out["per_seed"]) == ["1", "2", "3"]
     assert math.isclose(out["per_seed"]["3"], 1.0)
+
+
+def test_stats_refuses_pairs_whose_rows_trained_on_different_code(tmp_path):
+    sweep = make_sweep(tmp_path / "s", {f"{row}/seed={s}": ev(0.5 + 0.01 * (row == "DCRM"), 0.1)
+                                        for row in ("vanilla", "DCRM") for s in (0, 1, 2)})
+    a, b = ({"version": "0.1.0", "commit": c * 40, "modified": False} for c in "ab")
+    meta = json.loads((sweep / "sweep.json").read_text())
+    codes = {"vanilla/seed=0": [a], "DCRM/seed=0": [a], "vanilla/seed=1": [a],
+             "DCRM/seed=1": [a, b]}  # seed 2 recorded none (runs from before the record)
+    for entry in meta["runs"]:  # seed 0 through sweep.json, seed 1 through each run.json
+        if entry["name"] in codes and entry["name"].endswith("0"):
+            entry["code"] = codes[entry["name"]]
+        elif entry["name"] in codes:
+            (sweep / entry["name"] / "run.json").write_text(
+                json.dumps({"code": codes[entry["name"]]}))
+    (sweep / "sweep.json").write_text(json.dumps(meta))
+
+    with pytest.raises(SystemExit, match=r"seed 1 trained on aaaaaaaaaaaa then bbbbbbbbbbbb, "
+                                         r"'vanilla' on aaaaaaaaaaaa \("):
+        stats.main([str(sweep), "--metrics", "miou"])
+    assert not (sweep / "paired.json").exists()
+    assert stats.main([str(sweep), "--metrics", "miou", "--allow-mixed-code"]) == 0
+    check = json.loads((sweep / "paired.json").read_text())["code"]["DCRM"]
+    assert check["same"] == [0] and list(check["different"]) == ["1"] and check["unknown"] == [2]
+    text = (sweep / "paired.md").read_text()
+    assert "seed(s) 0 on the same commit; seed 1 on different code" in text
+    assert "seed(s) 2 not checkable" in text
+
+
+def test_same_code_tells_only_what_the_records_show():
+    a = {"version": "0.1.0", "commit": "a" * 40, "modified": False}
+    assert stats.same_code([a], [dict(a)]) is True
+    assert stats.same_code([a], [{**a, "commit": "b" * 40}]) is False
+    assert stats.same_code([a], [{**a, "modified": True}]) is None  # same commit, edits unknown
+    assert stats.same_code([{"version": "0.1.0"}], [{"version": "0.1.0"}]) is None
+    assert stats.same_code([{"version": "0.1.0"}], [{"version": "0.2.0"}]) is False
+    assert stats.same_code(None, [a]) is None

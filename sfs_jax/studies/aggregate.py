@@ -39,6 +39,7 @@ from sfs_jax import files, metrics
 from sfs_jax.config import flatten
 from sfs_jax.run import NEUTRAL_KEYS
 from sfs_jax.studies.naming import abbreviations, format_value
+from sfs_jax.studies.record import RUN_RECORD
 
 _SEED_DIR = re.compile(r"[A-Za-z_.]*seed=-?\d+")
 
@@ -56,6 +57,7 @@ class RunResult:
     eval: dict[str, Any] | None
     error: str | None = None
     train_seconds: float | None = None  # from the run's own eval.json, whatever the split
+    code: list[dict[str, Any]] | None = None  # the code versions it trained on (run.json)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,10 +121,11 @@ def _result(sweep_dir: Path, name: str, entry: Mapping[str, Any], split: str | N
     if state == "done" and evaluation is None:
         state = "partial"
     own = evaluation if split is None else files.read_json(workdir / "eval.json")
+    code = entry.get("code") or (files.read_json(workdir / RUN_RECORD) or {}).get("code")
     return RunResult(name=name, group=entry.get("group") or str(Path(name).parent),
                      label=entry.get("label"), seed=entry.get("seed"), state=state,
                      config=config, eval=evaluation, error=error if evaluation is None else None,
-                     train_seconds=(own or {}).get("train_seconds"))
+                     train_seconds=(own or {}).get("train_seconds"), code=code)
 
 
 def load_results(sweep_dir: str | Path, split: str | None = None

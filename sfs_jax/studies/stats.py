@@ -15,6 +15,12 @@ for seeds whose run folders are gone (a machine that went with its scratch disk)
 are then over the union of seeds, and ``earlier_seeds`` names the seeds taken from each file. A
 seed both sources hold must have the same difference (``checked_seeds``): only such a seed checks
 that the two describe one study, so keep one run's files where both can see them.
+
+Both rows of a pair must have trained on the same code. Where the runs recorded it (``code`` in
+each ``run.json``, written by the sweep), a pair whose rows differ is refused, naming the seed and
+both commits, unless ``--allow-mixed-code``; ``code`` in the output lists, per row, the seeds
+checked equal, those that differ and those that cannot be checked (a run that recorded no commit,
+or trained on a modified checkout).
 """
 
 from __future__ import annotations
@@ -53,9 +59,9 @@ def t_interval(diffs: Sequence[float], level: float = 0.95) -> dict[str, Any]:
     return {"mean": mean, "sd": sd, "n": n, "lo": mean - half, "hi": mean + half, "t": t}
 
 
-def by_group_and_seed(results: Sequence[RunResult]) -> dict[str, dict[int, Mapping[str, Any]]]:
-    """Finished runs as ``{row label: {seed: eval}}`` (the row label is the group folder)."""
-    out: dict[str, dict[int, Mapping[str, Any]]] = {}
+def _finished_by_row(results: Sequence[RunResult]) -> dict[str, dict[int, RunResult]]:
+    """Finished runs as ``{row label: {seed: run}}`` (the row label is the group folder)."""
+    out: dict[str, dict[int, RunResult]] = {}
     for r in results:
         seed = r.seed
         if seed is None:  # a folder of workdirs: the seed is in the run's folder name
@@ -63,8 +69,63 @@ def by_group_and_seed(results: Sequence[RunResult]) -> dict[str, dict[int, Mappi
             seed = int(found.group(1)) if found else None
         if r.eval is None or seed is None:
             continue
-        out.setdefault(r.label or r.group, {})[int(seed)] = r.eval
+        out.setdefault(r.label or r.group, {})[int(seed)] = r
     return out
+
+
+def by_group_and_seed(results: Sequence[RunResult]) -> dict[str, dict[int, Mapping[str, Any]]]:
+    """Finished runs as ``{row label: {seed: eval}}`` (the row label is the group folder)."""
+    return {label: {s: r.eval for s, r in seeds.items()}
+            for label, seeds in _finished_by_row(results).items()}
+
+
+def same_code(a: Sequence[Mapping[str, Any]] | None,
+              b: Sequence[Mapping[str, Any]] | None) -> bool | None:
+    """Whether two runs' ``code`` records (:func:`sfs_jax.studies.record.with_code`) are one
+    code: False where their versions or commits differ, True where both name the same unmodified
+    commits, None where that cannot be told (a record missing, no commit, a modified checkout)."""
+    if not a or not b:
+        return None
+    key = [[(c.get("version"), c.get("commit")) for c in codes] for codes in (a, b)]
+    if key[0] != key[1]:
+        return False
+    return True if all(c.get("commit") and not c.get("modified") for c in (*a, *b)) else None
+
+
+def _commits(codes: Sequence[Mapping[str, Any]]) -> str:
+    return " then ".join(str(c.get("commit") or f"version {c.get('version')}")[:12]
+                         + (" (modified)" if c.get("modified") else "") for c in codes)
+
+
+def code_check(results: Sequence[RunResult], baseline: str) -> dict[str, Any]:
+    """Per row but ``baseline``: the seeds whose two runs trained on the same code (``same``),
+    on different code (``different``: seed → [row's, baseline's commits]) and those that cannot
+    be checked (``unknown``)."""
+    runs = _finished_by_row(results)
+    base = runs.get(baseline, {})
+    out: dict[str, Any] = {}
+    for label, seeds in runs.items():
+        if label == baseline:
+            continue
+        row: dict[str, Any] = {"same": [], "different": {}, "unknown": []}
+        for s in sorted(set(seeds) & set(base)):
+            verdict = same_code(seeds[s].code, base[s].code)
+            if verdict is False:
+                row["different"][s] = [_commits(seeds[s].code), _commits(base[s].code)]
+            else:
+                row["same" if verdict else "unknown"].append(s)
+        out[label] = row
+    return out
+
+
+def mixed_code_error(check: Mapping[str, Any], baseline: str) -> str | None:
+    """One message naming every pair whose rows trained on different code, or None."""
+    found = [f"row '{label}' seed {s} trained on {mine}, '{baseline}' on {theirs}"
+             for label, row in check.items() for s, (mine, theirs) in row["different"].items()]
+    if not found:
+        return None
+    return ("not seed pairs, their rows trained on different code: " + "; ".join(found)
+            + " (train the partner on its row's commit, or pass --allow-mixed-code)")
 
 
 def paired_differences(rows: Mapping[str, Mapping[int, Mapping[str, Any]]], baseline: str,
@@ -159,6 +220,18 @@ def to_markdown(paired: Mapping[str, Any]) -> str:
                      "no seed in both, so nothing checks that it is the same study")
             lines.append(f"\n{label}: seed(s) {', '.join(map(str, seeds))} from {source} "
                          f"(not among this folder's finished runs); {check}.")
+    for label, row in paired.get("code", {}).items():
+        parts = []
+        if row["same"]:
+            parts.append(f"seed(s) {', '.join(map(str, row['same']))} on the same commit")
+        for s, (mine, theirs) in row["different"].items():
+            parts.append(f"seed {s} on different code ({mine} against {theirs})")
+        if row["unknown"]:
+            parts.append(f"seed(s) {', '.join(map(str, row['unknown']))} not checkable (no "
+                         "commit recorded, or a modified checkout)")
+        if parts:
+            lines.append(f"\nCode, {label} against {paired['baseline']}: " + "; ".join(parts)
+                         + ".")
     return "\n".join(lines) + "\n"
 
 
@@ -199,15 +272,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="an earlier paired.json whose seeds' folders are gone (repeatable)")
     p.add_argument("--name", default="",
                    help="stem of the output files (default: paired[_SPLIT])")
+    p.add_argument("--allow-mixed-code", action="store_true",
+                   help="pair rows that recorded different code (marked in the output)")
     args = p.parse_args(argv)
     sweep_dir = Path(args.sweep_dir)
     results, _ = load_results(sweep_dir, args.split)
     rows = by_group_and_seed(results)
+    check: dict[str, Any] = {}
     if args.baseline_eval:
         fixed = json.loads(Path(args.baseline_eval).read_text())
         rows[args.baseline] = {s: fixed for seeds in rows.values() for s in seeds}
+    else:
+        check = code_check(results, args.baseline)
+        error = mixed_code_error(check, args.baseline)
+        if error and not args.allow_mixed_code:
+            raise SystemExit(f"error: {sweep_dir}: {error}")
     paired = {**paired_differences(rows, args.baseline, args.metrics),
-              "result_file": result_file(args.split)}
+              "result_file": result_file(args.split), "code": check}
     for path in args.earlier:
         earlier = files.read_json(path)
         if earlier is None:
