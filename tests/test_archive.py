@@ -212,4 +212,6 @@ def test_same_code_tells_only_what_the_records_show():
     assert stats.same_code([a], [{**a, "modified": True}]) is None  # same commit, edits unknown
     assert stats.same_code([{"version": "0.1.0"}], [{"version": "0.1.0"}]) is None
     assert stats.same_code([{"version": "0.1.0"}], [{"version": "0.2.0"}]) is False
+    assert stats._commits([a, {"version": "0.2.0", "modified": True}]) == (
+        "aaaaaaaaaaaa then version 0.2.0 (modified)")
     assert stats.same_code(None, [a]) is None

@@ -93,8 +93,12 @@ def same_code(a: Sequence[Mapping[str, Any]] | None,
 
 
 def _commits(codes: Sequence[Mapping[str, Any]]) -> str:
-    return " then ".join(str(c.get("commit") or f"version {c.get('version')}")[:12]
-                         + (" (modified)" if c.get("modified") else "") for c in codes)
+    """A code record for a message: short commits (or versions) in order of the starts."""
+    def one(c: Mapping[str, Any]) -> str:
+        name = str(c["commit"])[:12] if c.get("commit") else f"version {c.get('version')}"
+        return name + (" (modified)" if c.get("modified") else "")
+
+    return " then ".join(one(c) for c in codes)
 
 
 def code_check(results: Sequence[RunResult], baseline: str) -> dict[str, Any]:
