@@ -5,8 +5,9 @@ from __future__ import annotations
 import os
 
 #: Compile-time over run-time: the suite's programs are small and many, and at LLVM -O0 XLA:CPU
-#: compiles them 20-45 % faster (docs/BENCHMARKS.md, "The test suite"); the values do not change (no
-#: fast-math either way), and the parity tests against PyTorch hold at the same tolerances.
+#: compiles them about 22 % faster (the whole suite and its 16 compile-heaviest tests alike;
+#: docs/BENCHMARKS.md, "The test suite"); the values do not change (no fast-math either way), and
+#: the parity tests against PyTorch hold at the same tolerances.
 SUITE_FLAGS = "--xla_backend_optimization_level=0"
 
 
