@@ -38,7 +38,7 @@ def _inputs(case, seed):
             jnp.asarray(rng.standard_normal(case[1]), jnp.float32), rng)
 
 
-@pytest.mark.parametrize("method", ["auto", "im2col", "matmul_vjp"])
+@pytest.mark.parametrize("method", ["auto", "matmul_grads", "im2col", "matmul_vjp"])
 @pytest.mark.parametrize("case", CASES, ids=[str(c[0]) + str(c[1][:2]) for c in CASES])
 def test_conv2d_values_and_gradients_equal_xla(case, method):
     _, _, strides, dilation, padding = case
@@ -91,6 +91,43 @@ def test_choose_conv_by_shape():
         assert layers.choose_conv((4, 2, 3, 512), (3, 3, 512, 512), (1, 1), pad1) == "xla"
     with pytest.raises(ValueError, match="conv method"), layers.conv_method("fast"):
         pass
+
+
+def test_choose_grads_by_cpu_and_map():
+    from sfs_jax.models.conv import XLA_GRADS_MIN_PIXELS, choose_grads
+
+    avx512, avx2 = frozenset({"AVX2", "AVX512F"}), frozenset({"AVX2"})
+    assert XLA_GRADS_MIN_PIXELS == 32 * 48
+    assert choose_grads((8, 32, 48, 64), "cpu", avx512) == "xla"
+    assert choose_grads((8, 16, 24, 128), "cpu", avx512) == "matmul"
+    assert choose_grads((8, 32, 48, 64), "cpu", avx2) == "matmul"
+    assert choose_grads((8, 128, 192, 3), "cpu", frozenset()) == "matmul"
+    assert choose_grads((8, 128, 192, 3), "gpu", avx512) == "matmul"
+
+
+def test_auto_leaves_large_maps_to_xla_on_avx512(monkeypatch):
+    """With AVX-512 reported, 'auto' traces XLA's convolution (no custom VJP) on a 40×40 map and
+    the matmul VJP on a 4×6 one; values and both gradients equal XLA's either way."""
+    from sfs_jax.models import conv as conv_lib
+
+    monkeypatch.setattr(conv_lib, "cpu_features", lambda: frozenset({"AVX512F"}))
+    pad = ((1, 1), (1, 1))
+    for x_shape, custom in (((1, 40, 40, 4), False), ((2, 4, 6, 4), True)):
+        case = (x_shape, (3, 3, 4, 6), (1, 1), (1, 1), pad)
+        with layers.conv_method("auto"):
+            jaxpr = str(jax.make_jaxpr(lambda x, k: layers.conv2d(x, k, (1, 1), pad))(
+                jnp.zeros(x_shape), jnp.zeros(case[1])))
+        assert ("custom_vjp" in jaxpr) is custom, jaxpr
+        test_conv2d_values_and_gradients_equal_xla(case, "auto")
+
+
+def test_conv_method_from_environment():
+    from sfs_jax.models.conv import method_from_env
+
+    assert method_from_env({}) == "auto"
+    assert method_from_env({"SFS_JAX_CONV": " matmul_grads "}) == "matmul_grads"
+    with pytest.raises(ValueError, match="SFS_JAX_CONV='fast'"):
+        method_from_env({"SFS_JAX_CONV": "fast"})
 
 
 def test_conv_module_matches_flax_conv_parameters_and_outputs():

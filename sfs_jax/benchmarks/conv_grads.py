@@ -7,11 +7,13 @@ multiplicity), then times ``jax.grad`` of each distinct shape (a random cotangen
 input and the kernel gradient) in rotating rounds under each formulation of
 ``models.conv``: XLA's convolution and its autodiff backward (``xla``), the im2col forward with
 autodiff (``im2col``), the matmul VJP with per-tap dW over the whole map and either input
-gradient (``taps_xla``, ``taps_col2im``) or the chosen one (``taps``), and the matmul VJP as
-shipped (``auto``: dW in bands of output rows where
+gradient (``taps_xla``, ``taps_col2im``) or the chosen one (``taps``), the matmul VJP as
+shipped (``matmul_grads``: dW in bands of output rows where
 :func:`~sfs_jax.models.conv.choose_weight_grad` says so, dx as
-:func:`~sfs_jax.models.conv.choose_input_grad` says; ``auto`` against ``taps`` is the bands
-alone). ``--dcrm`` adds DCRM's convolutions.
+:func:`~sfs_jax.models.conv.choose_input_grad` says; against ``taps`` it is the bands alone),
+and the default (``auto``: ``matmul_grads`` except where
+:func:`~sfs_jax.models.conv.choose_grads` leaves the convolution to XLA on this CPU).
+``--dcrm`` adds DCRM's convolutions.
 The last line is one JSON object: per shape the median ms of each, and the sum over the network
 weighted by multiplicity.
 """
@@ -34,7 +36,7 @@ import numpy as np
 
 from sfs_jax.models import conv as conv_lib
 
-VARIANTS = ("xla", "im2col", "taps_xla", "taps_col2im", "taps", "auto")
+VARIANTS = ("xla", "im2col", "taps_xla", "taps_col2im", "taps", "matmul_grads", "auto")
 
 
 def network_convs(model_name: str, batch: int, height: int, width: int,
@@ -56,7 +58,7 @@ def network_convs(model_name: str, batch: int, height: int, width: int,
 def grad_fn(shape: tuple, variant: str) -> Any:
     """A jitted ``(x, k, ct) -> (dx, dk)`` for one convolution shape under ``variant``."""
     _, _, strides, padding, dilation, groups = shape
-    method = {"xla": "xla", "im2col": "im2col"}.get(variant, "auto")
+    method = {"xla": "xla", "im2col": "im2col", "auto": "auto"}.get(variant, "matmul_grads")
     patches = []
     if variant.startswith("taps"):
         patches.append(mock.patch.object(conv_lib, "choose_weight_grad", lambda *a: 0))

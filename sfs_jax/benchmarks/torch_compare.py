@@ -249,6 +249,8 @@ def worker_fns(framework: str, case: str, baseline: bool = False
             fns["jax_folded"] = _jax_folded_eval(b, h, w)
         if baseline:
             fns["jax_xla_conv"] = _jax_fns(kind, b, h, w, False, "xla")
+            if kind == "train":
+                fns["jax_matmul_grads"] = _jax_fns(kind, b, h, w, False, "matmul_grads")
         return fns
     torch = _import_torch()
     from sfs_jax.benchmarks import torch_bisenet
@@ -305,7 +307,7 @@ def alternate(case: str, args: argparse.Namespace,
            "ratio": round(statistics.median(ratios), 3),
            "ratio_range": [round(min(ratios), 3), round(max(ratios), 3)],
            "ratio_is": f"{num} / {den}"}
-    for variant in ("jax_xla_conv", "jax_folded"):
+    for variant in ("jax_xla_conv", "jax_matmul_grads", "jax_folded"):
         if variant in per_alt[0]:
             row["ratio_" + variant.removeprefix("jax_")] = round(statistics.median(
                 m[variant] / m["torch"] for m in per_alt), 3)
@@ -324,7 +326,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--quick", action="store_true",
                    help=f"CI-sized: cases {', '.join(QUICK_CASES)}, 2 alternations of 2 rounds")
     p.add_argument("--baseline", action="store_true",
-                   help="also time ours with XLA's convolution everywhere")
+                   help="also time ours with XLA's convolution everywhere and, in training, "
+                        "with the matmul backward everywhere ('matmul_grads')")
     p.add_argument("--worker", choices=("jax", "torch"), default=None, help=argparse.SUPPRESS)
     args = p.parse_args(list(argv))
     if args.quick:

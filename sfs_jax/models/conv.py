@@ -16,13 +16,22 @@ convolution here has a hand-written VJP made of matmuls:
 
 The forward pass stays XLA's convolution except where an output side is 1 or 2 pixels, where XLA
 is pathological and one im2col matmul is 20–60× faster. 1×1 convolutions are plain matmuls.
+
+Which backward wins depends on the CPU (:func:`choose_grads`): on an AVX2 CPU (AMD EPYC Zen 1)
+the matmul backward took BiSeNet's training step at 8×128×192 from 1.71× PyTorch's time to
+1.04×, while on an AVX-512 CPU (AMD EPYC Zen 5) XLA's own backward was the faster one on large
+maps, so there those convolutions are left to XLA whole. ``SFS_JAX_CONV`` (one of
+:data:`CONV_METHODS`) sets the default formulation of a process, e.g. where
+``python -m sfs_jax.benchmarks.torch_compare --baseline`` finds another faster.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
-from collections.abc import Iterator, Sequence
+import importlib
+import os
+from collections.abc import Iterator, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -30,8 +39,19 @@ from jax import lax
 
 Pads = tuple[tuple[int, int], tuple[int, int]]
 
-CONV_METHODS = ("auto", "xla", "im2col", "matmul_vjp")
-_conv_method = ["auto"]
+CONV_METHODS = ("auto", "matmul_grads", "xla", "im2col", "matmul_vjp")
+CONV_ENV = "SFS_JAX_CONV"
+
+
+def method_from_env(env: Mapping[str, str] = os.environ) -> str:
+    """The process's default formulation: ``SFS_JAX_CONV`` if set, else ``'auto'``."""
+    method = env.get(CONV_ENV, "").strip() or "auto"
+    if method not in CONV_METHODS:
+        raise ValueError(f"{CONV_ENV}={method!r}: a conv method must be one of {CONV_METHODS}")
+    return method
+
+
+_conv_method = [method_from_env()]
 _recorders: list[list[tuple]] = []
 
 
@@ -39,11 +59,14 @@ _recorders: list[list[tuple]] = []
 def conv_method(method: str) -> Iterator[None]:
     """Force the formulation of every convolution traced inside the block (benchmarks, tests).
 
-    ``'auto'`` (the default) is XLA's forward where it is fast, im2col where an output side is
-    ≤ 2, and the matmul backward everywhere; ``'xla'`` is ``lax.conv_general_dilated`` forward
-    and backward (what ``flax.linen.Conv`` does); ``'im2col'`` is the im2col forward with the
-    gradients autodiff derives from it; ``'matmul_vjp'`` is im2col forward with the matmul
-    backward. The choice is made at trace time: a compiled function keeps its formulation.
+    ``'matmul_grads'`` is XLA's forward where it is fast, im2col where an output side is ≤ 2,
+    and the matmul backward everywhere; ``'auto'`` (the default) is the same except where
+    :func:`choose_grads` leaves a convolution to XLA whole; ``'xla'`` is
+    ``lax.conv_general_dilated`` forward and backward (what ``flax.linen.Conv`` does);
+    ``'im2col'`` is the im2col forward with the gradients autodiff derives from it;
+    ``'matmul_vjp'`` is im2col forward with the matmul backward. The default is ``'auto'`` or
+    ``SFS_JAX_CONV``'s value (:func:`method_from_env`). The choice is made at trace time: a
+    compiled function keeps its formulation.
     """
     if method not in CONV_METHODS:
         raise ValueError(f"conv method must be one of {CONV_METHODS}, got '{method}'")
@@ -93,6 +116,44 @@ def choose_conv(x_shape: Sequence[int], kernel_shape: Sequence[int], strides: Se
     ho = conv_out(int(x_shape[1]), kh, int(strides[0]), int(dilation[0]), tuple(padding[0]))
     wo = conv_out(int(x_shape[2]), kw, int(strides[1]), int(dilation[1]), tuple(padding[1]))
     return "im2col" if min(ho, wo) <= 2 else "xla"
+
+
+@functools.cache
+def cpu_features() -> frozenset[str]:
+    """The host CPU's instruction-set extensions as NumPy detected them (``'AVX512F'``, …);
+    empty where NumPy does not say."""
+    for name in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):
+        try:
+            found = importlib.import_module(name).__cpu_features__
+        except (ImportError, AttributeError):
+            continue
+        return frozenset(k for k, on in found.items() if on)
+    return frozenset()
+
+
+#: On CPUs with AVX-512, convolutions on input maps of at least this many pixels (32×48) keep
+#: XLA's own backward under ``'auto'``.
+XLA_GRADS_MIN_PIXELS = 1536
+
+
+def choose_grads(x_shape: Sequence[int], backend: str | None = None,
+                 features: frozenset[str] | None = None) -> str:
+    """The backward of a convolution under ``'auto'``: ``'xla'`` (XLA's convolution, forward
+    and autodiff backward) or ``'matmul'`` (the matmul VJP).
+
+    Measured on two CPU kinds, each over BiSeNet's training step (docs/BENCHMARKS.md, "BiSeNet
+    against PyTorch, and the convolution backward by CPU kind"): with AVX2 only (AMD EPYC Zen 1) the matmul backward
+    was 1.5–2.3× faster than XLA's weight gradient on every shape and the step 0.83× of XLA's;
+    with AVX-512 (AMD EPYC Zen 5) XLA's backward on maps from 32×48 up and the matmul one below
+    took the step to 0.84–0.94× of the matmul backward everywhere at batch 8 at 128×192, 2 at
+    320² and 4 at 64×96 alike (XLA's everywhere stays pathological on maps of 2×3). Off the CPU
+    (``jax.default_backend()`` when ``backend`` is None) nothing was measured and the choice
+    stays the matmul backward. ``features`` defaults to :func:`cpu_features`."""
+    if (backend or jax.default_backend()) != "cpu":
+        return "matmul"
+    features = cpu_features() if features is None else features
+    pixels = int(x_shape[1]) * int(x_shape[2])
+    return "xla" if "AVX512F" in features and pixels >= XLA_GRADS_MIN_PIXELS else "matmul"
 
 
 def choose_input_grad(x_shape: Sequence[int], kernel_shape: Sequence[int],
@@ -333,5 +394,7 @@ def _conv2d(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: 
         return _xla_conv(x, kernel, strides, padding, dilation, groups)
     if method == "im2col":
         return _forward(x, kernel, strides, padding, dilation, "im2col")
+    if method == "auto" and forward == "xla" and choose_grads(x.shape) == "xla":
+        return _xla_conv(x, kernel, strides, padding, dilation)
     return _conv_matmul_vjp(x, kernel, strides, padding, dilation,
                             "xla" if forward == "xla" else "im2col")
