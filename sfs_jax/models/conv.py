@@ -142,8 +142,9 @@ def choose_grads(x_shape: Sequence[int], backend: str | None = None,
     and autodiff backward) or ``'matmul'`` (the matmul VJP).
 
     Measured on two CPU kinds, each over BiSeNet's training step (docs/BENCHMARKS.md, "BiSeNet
-    against PyTorch, and the convolution backward by CPU kind"): with AVX2 only (AMD EPYC Zen 1) the matmul backward
-    was 1.5–2.3× faster than XLA's weight gradient on every shape and the step 0.83× of XLA's;
+    against PyTorch, and the convolution backward by CPU kind"): with AVX2 only (AMD EPYC Zen
+    1) the matmul backward was 1.5–2.3× faster than XLA's weight gradient on every shape and the
+    step 0.83× of XLA's;
     with AVX-512 (AMD EPYC Zen 5) XLA's backward on maps from 32×48 up and the matmul one below
     took the step to 0.84–0.94× of the matmul backward everywhere at batch 8 at 128×192, 2 at
     320² and 4 at 64×96 alike (XLA's everywhere stays pathological on maps of 2×3). Off the CPU
