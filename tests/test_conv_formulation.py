@@ -105,20 +105,31 @@ def test_choose_grads_by_cpu_and_map():
     assert choose_grads((8, 128, 192, 3), "gpu", avx512) == "matmul"
 
 
-def test_auto_leaves_large_maps_to_xla_on_avx512(monkeypatch):
-    """With AVX-512 reported, 'auto' traces XLA's convolution (no custom VJP) on a 40×40 map and
-    the matmul VJP on a 4×6 one; values and both gradients equal XLA's either way."""
+def _has_matmul_vjp(method, x_shape, k_shape, pad):
+    with layers.conv_method(method):
+        jaxpr = jax.make_jaxpr(lambda x, k: layers.conv2d(x, k, (1, 1), pad))(
+            jnp.zeros(x_shape), jnp.zeros(k_shape))
+    return "custom_vjp" in str(jaxpr)
+
+
+@pytest.mark.skipif(jax.default_backend() != "cpu", reason="the rule is the CPU's")
+def test_auto_leaves_large_maps_to_xla_on_avx512_only(monkeypatch):
+    """'auto' traces XLA's convolution (no custom VJP) for a 3×3 kernel on a 40×40 map where
+    AVX-512 is reported, and the matmul VJP on a 4×6 map, for a 1×1 kernel, without AVX-512 and
+    under 'matmul_grads'; values and both gradients equal XLA's every way."""
     from sfs_jax.models import conv as conv_lib
 
+    pad, no_pad = ((1, 1), (1, 1)), ((0, 0), (0, 0))
+    big, small, k3, k1 = (1, 40, 40, 4), (2, 4, 6, 4), (3, 3, 4, 6), (1, 1, 4, 6)
     monkeypatch.setattr(conv_lib, "cpu_features", lambda: frozenset({"AVX512F"}))
-    pad = ((1, 1), (1, 1))
-    for x_shape, custom in (((1, 40, 40, 4), False), ((2, 4, 6, 4), True)):
-        case = (x_shape, (3, 3, 4, 6), (1, 1), (1, 1), pad)
-        with layers.conv_method("auto"):
-            jaxpr = str(jax.make_jaxpr(lambda x, k: layers.conv2d(x, k, (1, 1), pad))(
-                jnp.zeros(x_shape), jnp.zeros(case[1])))
-        assert ("custom_vjp" in jaxpr) is custom, jaxpr
-        test_conv2d_values_and_gradients_equal_xla(case, "auto")
+    assert not _has_matmul_vjp("auto", big, k3, pad)
+    assert _has_matmul_vjp("auto", small, k3, pad)
+    assert _has_matmul_vjp("auto", big, k1, no_pad)
+    assert _has_matmul_vjp("matmul_grads", big, k3, pad)
+    for x_shape in (big, small):
+        test_conv2d_values_and_gradients_equal_xla((x_shape, k3, (1, 1), (1, 1), pad), "auto")
+    monkeypatch.setattr(conv_lib, "cpu_features", lambda: frozenset({"AVX2"}))
+    assert _has_matmul_vjp("auto", big, k3, pad)
 
 
 def test_conv_method_from_environment():

@@ -80,7 +80,7 @@ def test_conv_grads_variants_time_the_same_gradients(monkeypatch):
     from sfs_jax.benchmarks import conv_grads
     from sfs_jax.models import conv as conv_lib
 
-    # bands forced where the shipped rule picks them, so that 'auto' differs from 'taps'
+    # bands forced where the shipped rule picks them, so that 'matmul_grads' differs from 'taps'
     monkeypatch.setattr(conv_lib, "choose_weight_grad", lambda *a: 2)
     shape = ((1, 6, 5, 3), (3, 3, 3, 4), (1, 1), ((1, 1), (1, 1)), (1, 1), 1)
     grads = {v: conv_grads.grad_fn(shape, v)() for v in conv_grads.VARIANTS}

@@ -29,7 +29,7 @@ def _groups(method: str) -> collections.Counter:
     return found
 
 
-@pytest.mark.parametrize("method", ["auto", "xla"])
+@pytest.mark.parametrize("method", ["matmul_grads", "xla"])
 def test_a_convs_forward_and_both_gradients_are_told_apart(method):
     found = _groups(method)
     for group in ("conv forward", "conv backward dx", "conv backward dW"):

@@ -355,9 +355,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--case", default="train_8x128x192",
                    help="train_4x64x96 | train_8x128x192 | train_2x320x320")
     p.add_argument("--steps", type=int, default=3, help="profiled steps (after two warm-ups)")
-    p.add_argument("--conv-method", action="append", default=None,
-                   help="our convolution formulation(s) to profile (auto, matmul_grads, xla); "
-                        "repeatable")
+    from sfs_jax.models.conv import CONV_METHODS
+
+    p.add_argument("--conv-method", action="append", default=None, choices=CONV_METHODS,
+                   help="our convolution formulation(s) to profile; repeatable")
     p.add_argument("--no-torch", action="store_true", help="profile ours only")
     p.add_argument("--json", default=None, help="also write the results to this file")
     p.add_argument("--worker", choices=("jax", "torch"), help=argparse.SUPPRESS)

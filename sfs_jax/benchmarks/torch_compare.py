@@ -343,6 +343,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from sfs_jax.models import conv
+
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if args.worker:
         print(json.dumps(run_worker(args.worker, args.cases[0], args.rounds, args.warmup,
@@ -356,7 +358,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     result: dict[str, Any] = {
         "what": "BiSeNet R18 vs PyTorch BiSeNet V1 R18, same weights, separate processes "
-                "alternated", "cpu": _cpu_name(), "cpus": os.cpu_count(), "jax": jax.__version__,
+                "alternated", "cpu": _cpu_name(), "cpus": os.cpu_count(),
+        "avx512": "AVX512F" in conv.cpu_features(), "conv_method": conv.method_from_env(),
+        "jax": jax.__version__,
         "torch": getattr(torch, "__version__", None), "alternations": args.alternations,
         "rounds": args.rounds, "date": time.strftime("%Y-%m-%d"),
         "load_average": os.getloadavg()[0], "cases": {}}

@@ -1,9 +1,9 @@
-"""2-D convolution formulations, chosen by shape, with a matmul backward pass.
+"""2-D convolution formulations, chosen by shape and CPU, with a matmul backward pass.
 
-XLA's CPU convolution is close to PyTorch's in the forward pass, but its backward convolutions
-(the input and the weight gradient) are not: they were most of a BiSeNet training step's gap to
-PyTorch on a 2-core CPU, while XLA's float32 matmul runs as fast as PyTorch's. So every ungrouped
-convolution here has a hand-written VJP made of matmuls:
+XLA's CPU convolution is close to PyTorch's in the forward pass, but on an AVX2 CPU its backward
+convolutions (the input and the weight gradient) are not: they were most of a BiSeNet training
+step's gap to PyTorch on a 2-core CPU, while XLA's float32 matmul runs as fast as PyTorch's. So
+ungrouped convolutions here can have a hand-written VJP made of matmuls:
 
 - weight gradient ``dW[tap] = x_tapᵀ · dy``, one matmul per kernel tap (``x_tap``: a strided
   slice of the padded input, read in place; no im2col matrix is built or transposed); where
@@ -18,11 +18,13 @@ The forward pass stays XLA's convolution except where an output side is 1 or 2 p
 is pathological and one im2col matmul is 20–60× faster. 1×1 convolutions are plain matmuls.
 
 Which backward wins depends on the CPU (:func:`choose_grads`): on an AVX2 CPU (AMD EPYC Zen 1)
-the matmul backward took BiSeNet's training step at 8×128×192 from 1.71× PyTorch's time to
-1.04×, while on an AVX-512 CPU (AMD EPYC Zen 5) XLA's own backward was the faster one on large
-maps, so there those convolutions are left to XLA whole. ``SFS_JAX_CONV`` (one of
-:data:`CONV_METHODS`) sets the default formulation of a process, e.g. where
-``python -m sfs_jax.benchmarks.torch_compare --baseline`` finds another faster.
+the matmul backward, with the max-pool backward's rewrite, took BiSeNet's training step at
+8×128×192 from 1.71× PyTorch's time to 1.04×, while on an AVX-512 CPU (AMD EPYC Zen 5) XLA's
+own backward was the faster one for k > 1 kernels on large maps, so there those convolutions
+are left to XLA whole (1×1 convolutions and im2col forwards keep the matmul VJP).
+``SFS_JAX_CONV`` (one of :data:`CONV_METHODS`) sets the default formulation of a process, e.g.
+where ``python -m sfs_jax.benchmarks.torch_compare --baseline`` finds another faster, or on a
+cluster of mixed CPUs, where each host would otherwise trace its own choice.
 """
 
 from __future__ import annotations
@@ -44,7 +46,8 @@ CONV_ENV = "SFS_JAX_CONV"
 
 
 def method_from_env(env: Mapping[str, str] = os.environ) -> str:
-    """The process's default formulation: ``SFS_JAX_CONV`` if set, else ``'auto'``."""
+    """The process's default formulation: ``SFS_JAX_CONV`` if set, else ``'auto'``. Read when
+    the module is imported, so an unknown value stops the import with this error."""
     method = env.get(CONV_ENV, "").strip() or "auto"
     if method not in CONV_METHODS:
         raise ValueError(f"{CONV_ENV}={method!r}: a conv method must be one of {CONV_METHODS}")
@@ -59,12 +62,13 @@ _recorders: list[list[tuple]] = []
 def conv_method(method: str) -> Iterator[None]:
     """Force the formulation of every convolution traced inside the block (benchmarks, tests).
 
-    ``'matmul_grads'`` is XLA's forward where it is fast, im2col where an output side is ≤ 2,
-    and the matmul backward everywhere; ``'auto'`` (the default) is the same except where
-    :func:`choose_grads` leaves a convolution to XLA whole; ``'xla'`` is
+    ``'matmul_grads'`` is XLA's forward where it is fast (im2col where an output side is ≤ 2,
+    a matmul for 1×1) with the matmul backward everywhere; ``'auto'`` (the default) is the same
+    except where :func:`choose_grads` leaves a convolution to XLA whole; ``'xla'`` is
     ``lax.conv_general_dilated`` forward and backward (what ``flax.linen.Conv`` does);
     ``'im2col'`` is the im2col forward with the gradients autodiff derives from it;
-    ``'matmul_vjp'`` is im2col forward with the matmul backward. The default is ``'auto'`` or
+    ``'matmul_vjp'`` is the matmul backward under the im2col forward everywhere (where
+    ``'matmul_grads'`` keeps XLA's forward). The default is ``'auto'`` or
     ``SFS_JAX_CONV``'s value (:func:`method_from_env`). The choice is made at trace time: a
     compiled function keeps its formulation.
     """
@@ -131,8 +135,8 @@ def cpu_features() -> frozenset[str]:
     return frozenset()
 
 
-#: On CPUs with AVX-512, convolutions on input maps of at least this many pixels (32×48) keep
-#: XLA's own backward under ``'auto'``.
+#: On CPUs with AVX-512, convolutions with XLA's forward (k > 1, output sides > 2) on input maps
+#: of at least this many pixels (32×48) keep XLA's own backward under ``'auto'``.
 XLA_GRADS_MIN_PIXELS = 1536
 
 
@@ -141,15 +145,16 @@ def choose_grads(x_shape: Sequence[int], backend: str | None = None,
     """The backward of a convolution under ``'auto'``: ``'xla'`` (XLA's convolution, forward
     and autodiff backward) or ``'matmul'`` (the matmul VJP).
 
-    Measured on two CPU kinds, each over BiSeNet's training step (docs/BENCHMARKS.md, "BiSeNet
-    against PyTorch, and the convolution backward by CPU kind"): with AVX2 only (AMD EPYC Zen
-    1) the matmul backward was 1.5–2.3× faster than XLA's weight gradient on every shape and the
-    step 0.83× of XLA's;
-    with AVX-512 (AMD EPYC Zen 5) XLA's backward on maps from 32×48 up and the matmul one below
-    took the step to 0.84–0.94× of the matmul backward everywhere at batch 8 at 128×192, 2 at
-    320² and 4 at 64×96 alike (XLA's everywhere stays pathological on maps of 2×3). Off the CPU
-    (``jax.default_backend()`` when ``backend`` is None) nothing was measured and the choice
-    stays the matmul backward. ``features`` defaults to :func:`cpu_features`."""
+    Measured on two CPU kinds (docs/BENCHMARKS.md, "BiSeNet against PyTorch, and the
+    convolution backward by CPU kind"). With AVX2 only (AMD EPYC Zen 1) the matmul backward was
+    1.5–2.3× faster than XLA's weight gradient on every BiSeNet shape, and BiSeNet's training
+    step with it 0.83× of the step with XLA's. With AVX-512 (AMD EPYC Zen 5) XLA's backward on
+    maps from 32×48 up and the matmul one below took the step to 0.84–0.94× of the matmul
+    backward everywhere, at batch 8 at 128×192, 2 at 320² and 4 at 64×96 alike (XLA's on every
+    map stays pathological on maps of 2×3). The caller applies it only where the forward is
+    XLA's (k > 1, output sides > 2). Off the CPU (``jax.default_backend()`` when ``backend`` is
+    None) nothing was measured and the choice stays the matmul backward. ``features`` defaults
+    to :func:`cpu_features`."""
     if (backend or jax.default_backend()) != "cpu":
         return "matmul"
     features = cpu_features() if features is None else features
@@ -391,11 +396,10 @@ def _conv2d(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: 
             dilation: tuple[int, int], groups: int) -> jax.Array:
     method = _conv_method[0]
     forward = choose_conv(x.shape, kernel.shape, strides, padding, groups, dilation)
-    if method == "xla" or groups != 1 or x.ndim != 4:
+    if (method == "xla" or groups != 1 or x.ndim != 4
+            or (method == "auto" and forward == "xla" and choose_grads(x.shape) == "xla")):
         return _xla_conv(x, kernel, strides, padding, dilation, groups)
     if method == "im2col":
         return _forward(x, kernel, strides, padding, dilation, "im2col")
-    if method == "auto" and forward == "xla" and choose_grads(x.shape) == "xla":
-        return _xla_conv(x, kernel, strides, padding, dilation)
     return _conv_matmul_vjp(x, kernel, strides, padding, dilation,
                             "xla" if forward == "xla" else "im2col")
