@@ -97,12 +97,15 @@ def test_choose_grads_by_cpu_and_map():
     from sfs_jax.models.conv import XLA_GRADS_MIN_PIXELS, choose_grads
 
     avx512, avx2 = frozenset({"AVX2", "AVX512F"}), frozenset({"AVX2"})
+    k64, stem, generator = (3, 3, 64, 64), (7, 7, 3, 64), (3, 3, 11, 32)
     assert XLA_GRADS_MIN_PIXELS == 32 * 48
-    assert choose_grads((8, 32, 48, 64), "cpu", avx512) == "xla"
-    assert choose_grads((8, 16, 24, 128), "cpu", avx512) == "matmul"
-    assert choose_grads((8, 32, 48, 64), "cpu", avx2) == "matmul"
-    assert choose_grads((8, 128, 192, 3), "cpu", frozenset()) == "matmul"
-    assert choose_grads((8, 128, 192, 3), "gpu", avx512) == "matmul"
+    assert choose_grads((8, 32, 48, 64), k64, "cpu", avx512) == "xla"
+    assert choose_grads((8, 128, 192, 3), stem, "cpu", avx512) == "xla"
+    assert choose_grads((8, 128, 192, 11), generator, "cpu", avx512) == "matmul"
+    assert choose_grads((8, 16, 24, 128), (3, 3, 128, 128), "cpu", avx512) == "matmul"
+    assert choose_grads((8, 32, 48, 64), k64, "cpu", avx2) == "matmul"
+    assert choose_grads((8, 128, 192, 3), stem, "cpu", frozenset()) == "matmul"
+    assert choose_grads((8, 128, 192, 3), stem, "gpu", avx512) == "matmul"
 
 
 def _has_matmul_vjp(method, x_shape, k_shape, pad):
@@ -114,17 +117,19 @@ def _has_matmul_vjp(method, x_shape, k_shape, pad):
 
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the rule is the CPU's")
 def test_auto_leaves_large_maps_to_xla_on_avx512_only(monkeypatch):
-    """'auto' traces XLA's convolution (no custom VJP) for a 3×3 kernel on a 40×40 map where
-    AVX-512 is reported, and the matmul VJP on a 4×6 map, for a 1×1 kernel, without AVX-512 and
-    under 'matmul_grads'; values and both gradients equal XLA's every way."""
+    """'auto' traces XLA's convolution (no custom VJP) for a 3×3 kernel to 64 channels on a
+    40×40 map where AVX-512 is reported, and the matmul VJP on a 4×6 map, for a 1×1 kernel, for
+    32 output channels, without AVX-512 and under 'matmul_grads'; values and both gradients equal
+    XLA's every way."""
     from sfs_jax.models import conv as conv_lib
 
     pad, no_pad = ((1, 1), (1, 1)), ((0, 0), (0, 0))
-    big, small, k3, k1 = (1, 40, 40, 4), (2, 4, 6, 4), (3, 3, 4, 6), (1, 1, 4, 6)
+    big, small, k3, k1 = (1, 40, 40, 4), (2, 4, 6, 4), (3, 3, 4, 64), (1, 1, 4, 64)
     monkeypatch.setattr(conv_lib, "cpu_features", lambda: frozenset({"AVX512F"}))
     assert not _has_matmul_vjp("auto", big, k3, pad)
     assert _has_matmul_vjp("auto", small, k3, pad)
     assert _has_matmul_vjp("auto", big, k1, no_pad)
+    assert _has_matmul_vjp("auto", big, (3, 3, 4, 32), pad)  # narrow: DCRM's generator
     assert _has_matmul_vjp("matmul_grads", big, k3, pad)
     for x_shape in (big, small):
         test_conv2d_values_and_gradients_equal_xla((x_shape, k3, (1, 1), (1, 1), pad), "auto")

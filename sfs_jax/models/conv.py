@@ -136,12 +136,14 @@ def cpu_features() -> frozenset[str]:
 
 
 #: On CPUs with AVX-512, convolutions with XLA's forward (k > 1, output sides > 2) on input maps
-#: of at least this many pixels (32×48) keep XLA's own backward under ``'auto'``.
+#: of at least this many pixels (32×48), with at least this many output channels, keep XLA's own
+#: backward under ``'auto'``.
 XLA_GRADS_MIN_PIXELS = 1536
+XLA_GRADS_MIN_CHANNELS = 64
 
 
-def choose_grads(x_shape: Sequence[int], backend: str | None = None,
-                 features: frozenset[str] | None = None) -> str:
+def choose_grads(x_shape: Sequence[int], kernel_shape: Sequence[int],
+                 backend: str | None = None, features: frozenset[str] | None = None) -> str:
     """The backward of a convolution under ``'auto'``: ``'xla'`` (XLA's convolution, forward
     and autodiff backward) or ``'matmul'`` (the matmul VJP).
 
@@ -151,7 +153,9 @@ def choose_grads(x_shape: Sequence[int], backend: str | None = None,
     step with it 0.83× of the step with XLA's. With AVX-512 (AMD EPYC Zen 5) XLA's backward on
     maps from 32×48 up and the matmul one below took the step to 0.84–0.94× of the matmul
     backward everywhere, at batch 8 at 128×192, 2 at 320² and 4 at 64×96 alike (XLA's on every
-    map stays pathological on maps of 2×3). The caller applies it only where the forward is
+    map stays pathological on maps of 2×3). Narrow outputs keep the matmul backward: DCRM's
+    3×3 11→32 generator at 8×128×192, whose dW runs in bands, took 38 ms that way against XLA's
+    67 (dx + dW alone). The caller applies it only where the forward is
     XLA's (k > 1, output sides > 2). Off the CPU (``jax.default_backend()`` when ``backend`` is
     None) nothing was measured and the choice stays the matmul backward. ``features`` defaults
     to :func:`cpu_features`."""
@@ -159,7 +163,9 @@ def choose_grads(x_shape: Sequence[int], backend: str | None = None,
         return "matmul"
     features = cpu_features() if features is None else features
     pixels = int(x_shape[1]) * int(x_shape[2])
-    return "xla" if "AVX512F" in features and pixels >= XLA_GRADS_MIN_PIXELS else "matmul"
+    wide = int(kernel_shape[-1]) >= XLA_GRADS_MIN_CHANNELS
+    big = pixels >= XLA_GRADS_MIN_PIXELS
+    return "xla" if "AVX512F" in features and big and wide else "matmul"
 
 
 def choose_input_grad(x_shape: Sequence[int], kernel_shape: Sequence[int],
@@ -397,7 +403,8 @@ def _conv2d(x: jax.Array, kernel: jax.Array, strides: tuple[int, int], padding: 
     method = _conv_method[0]
     forward = choose_conv(x.shape, kernel.shape, strides, padding, groups, dilation)
     if (method == "xla" or groups != 1 or x.ndim != 4
-            or (method == "auto" and forward == "xla" and choose_grads(x.shape) == "xla")):
+            or (method == "auto" and forward == "xla"
+                and choose_grads(x.shape, kernel.shape) == "xla")):
         return _xla_conv(x, kernel, strides, padding, dilation, groups)
     if method == "im2col":
         return _forward(x, kernel, strides, padding, dilation, "im2col")
