@@ -155,10 +155,10 @@ def choose_grads(x_shape: Sequence[int], kernel_shape: Sequence[int],
     backward everywhere, at batch 8 at 128×192, 2 at 320² and 4 at 64×96 alike (XLA's on every
     map stays pathological on maps of 2×3). Narrow outputs keep the matmul backward: DCRM's
     3×3 11→32 generator at 8×128×192, whose dW runs in bands, took 38 ms that way against XLA's
-    67 (dx + dW alone). The caller applies it only where the forward is
-    XLA's (k > 1, output sides > 2). Off the CPU (``jax.default_backend()`` when ``backend`` is
-    None) nothing was measured and the choice stays the matmul backward. ``features`` defaults
-    to :func:`cpu_features`."""
+    67 (dx + dW alone). The caller applies it only where the forward is XLA's (k > 1, output
+    sides > 2). Off the CPU (``jax.default_backend()`` when ``backend`` is None) nothing was
+    measured and the choice stays the matmul backward. ``features`` defaults to
+    :func:`cpu_features`."""
     if (backend or jax.default_backend()) != "cpu":
         return "matmul"
     features = cpu_features() if features is None else features
